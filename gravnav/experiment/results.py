@@ -1,0 +1,139 @@
+"""The results file and its aggregation over Monte Carlo seeds (ARCHITECTURE.md, results file).
+
+``results.json`` (schema ``gravnav.results/1``)::
+
+    run_id, created, git_revision, preset, description, seeds,
+    scenarios: {NAME: {config, pcrlb_rmse_m, pcrlb_white_rmse_m, pcrlb_rw_rmse_m,
+                       gradient_rms_mgal_per_km, matchers: {LABEL: ROW}}},
+    matchers, pcrlb_rmse_m            (those of the first scenario, for convenience)
+
+ROW holds the seed means of rmse_m, final_m, max_m, p95_m, success_rate, the pooled
+step_ms_median / step_ms_p95, nees_mean and inside_95 where a covariance exists,
+diverged_runs (runs with any step flagged diverged), fixes (per run), per_seed
+(one row per seed) and summary (mean, std, ci95_low, ci95_high per metric).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import subprocess
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from gravnav.metrics import monte_carlo_summary
+
+SCHEMA = "gravnav.results/1"
+SUMMARIZED = ("rmse_m", "final_m", "max_m", "p95_m", "success_rate")
+
+#: The paper's reported figures (ALGORITHM.md §8), to put beside ours.
+PAPER_REFERENCE = {
+    "simulation": {"ins": 997.18, "tercom": 515.84, "iccp": 384.92, "pc-mapf-gm": 272.56},
+    "strong": {"tercom": 358.63, "iccp": 299.16, "pc-mapf-gm": 214.19},
+    "flat": {"tercom": 927.41, "iccp": 731.57, "pc-mapf-gm": 417.22},
+    "striped": {"tercom": 813.76, "iccp": 642.98, "pc-mapf-gm": 352.94},
+    "lake": {"ins": 1953.3, "tercom": 899.9, "iccp": 772.3, "pc-mapf-gm": 528.2},
+    "ablation": {"pf": 412.74, "pf+suit": 342.91, "pf+suit+ms": 309.67, "pc-mapf-gm": 272.56},
+}
+#: Table 4's success rates and per-step times [s].
+PAPER_ABLATION = {
+    "pf": (0.611, 0.72), "pf+suit": (0.827, 0.68), "pf+suit+ms": (0.902, 0.96), "pc-mapf-gm": (0.983, 1.14),
+}
+
+
+def git_revision(cwd: Path | None = None) -> str:
+    """``git describe --always --dirty`` of the source tree, or "unknown"."""
+    try:
+        here = cwd or Path(__file__).resolve().parents[2]
+        out = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=here, capture_output=True, text=True, timeout=5)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def new_run_id() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ") + "-" + uuid.uuid4().hex[:6]
+
+
+def _json_safe(x):
+    if isinstance(x, dict):
+        return {str(k): _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        return None if not np.isfinite(x) else float(x)
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    if isinstance(x, np.ndarray):
+        return _json_safe(x.tolist())
+    return x
+
+
+def aggregate_rows(per_seed: list[dict], step_ms_all: np.ndarray | None = None) -> dict:
+    """Seed means plus Monte Carlo summaries of one matcher's per-seed rows."""
+    row: dict = {}
+    summary = {}
+    for key in SUMMARIZED:
+        vals = np.array([r[key] for r in per_seed], dtype=float)
+        row[key] = float(np.mean(vals))
+        summary[key] = monte_carlo_summary(vals)
+    for key in ("nees_mean", "inside_95"):
+        vals = [r[key] for r in per_seed if key in r and r[key] is not None and np.isfinite(r[key])]
+        if vals:
+            row[key] = float(np.mean(vals))
+    row["step_ms_median"] = float(np.median([r["step_ms_median"] for r in per_seed]))
+    row["step_ms_p95"] = float(np.median([r["step_ms_p95"] for r in per_seed]))
+    row["diverged_runs"] = int(sum(r["diverged_steps"] > 0 for r in per_seed))
+    row["fixes"] = int(per_seed[0]["fixes"])
+    row["per_seed"] = per_seed
+    row["summary"] = summary
+    return row
+
+
+def build_results(experiment, task_results: list[dict], *, seeds: list[int], run_id: str | None = None) -> dict:
+    """Aggregate task results (from :func:`~gravnav.experiment.runner.run_tasks`) into the results dict."""
+    scenarios = {}
+    for run in experiment.runs:
+        name = run.scenario.name
+        mine = [r for r in task_results if r["scenario"] == name]
+        matchers = {}
+        for case in run.cases:
+            per_seed = [dict(seed=r["seed"], **r["rows"][case.label]) for r in mine]
+            matchers[case.label] = aggregate_rows(per_seed)
+            matchers[case.label]["matcher"] = case.name
+            matchers[case.label]["options"] = case.options
+        bounds = {k: float(np.mean([r["bounds"][k] for r in mine])) for k in mine[0]["bounds"]} if mine else {}
+        scenarios[name] = {"config": run.scenario.to_dict(), **bounds, "matchers": matchers}
+    first = next(iter(scenarios.values()))
+    res = {
+        "schema": SCHEMA,
+        "run_id": run_id or new_run_id(),
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "git_revision": git_revision(),
+        "preset": experiment.name,
+        "description": experiment.description,
+        "reference": experiment.reference,
+        "seeds": list(seeds),
+        "scenarios": scenarios,
+        "matchers": first["matchers"],
+        "pcrlb_rmse_m": first.get("pcrlb_rmse_m"),
+    }
+    return _json_safe(res)
+
+
+def write_results(out_dir: Path, results: dict, task_results: list[dict] | None = None) -> Path:
+    """Write ``results.json`` (and ``tracks/<scenario>-<seed>.npz`` with every fix) into ``out_dir``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / "results.json"
+    path.write_text(json.dumps(results, indent=2, sort_keys=False) + "\n")
+    if task_results:
+        tdir = out_dir / "tracks"
+        tdir.mkdir(exist_ok=True)
+        for r in task_results:
+            np.savez_compressed(tdir / f"{r['scenario']}-seed{r['seed']}.npz", **r["tracks"])
+    return path

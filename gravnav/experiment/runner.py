@@ -1,0 +1,140 @@
+"""Offline experiments: scenario x matchers x seeds, in-process (ALGORITHM.md §7).
+
+One *case* is a labelled matcher configuration (``label``, registry ``name``,
+config ``options``); one *task* is a (scenario, seed) pair: the world is built
+once and every case runs on the very same matching samples. Tasks spread over a
+process pool; results do not depend on the pool (each task is deterministic).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gravnav.matchers.base import Fix
+from gravnav.matchers.registry import make_matcher
+from gravnav.metrics import consistency, horizontal_errors, summarize_errors
+from gravnav.sampling import MatchingSample
+from gravnav.scenario.config import ScenarioConfig
+from gravnav.scenario.world import World, build_world, matcher_rng
+
+#: Matching sample from which every matcher is scored: the paper starts matching
+#: at the 60th sample (window L = 60), so all rows are compared on the same samples.
+DEFAULT_SCORE_FROM = 59
+
+
+@dataclass(frozen=True)
+class Case:
+    """A labelled matcher configuration.
+
+    Parameters
+    ----------
+    label : str
+        Row name in tables (e.g. ``"pc-mapf-gm[eta=0.3]"``).
+    name : str
+        Registry name of the matcher.
+    options : dict
+        Config overrides.
+    """
+
+    label: str
+    name: str
+    options: dict = field(default_factory=dict)
+
+
+@dataclass
+class MatcherRun:
+    """The fixes of one case in one world, with per-step compute times [ms]."""
+
+    label: str
+    fixes: list[Fix]
+    step_ms: np.ndarray
+
+    @property
+    def positions(self) -> np.ndarray:
+        return np.array([f.position for f in self.fixes])
+
+    @property
+    def covariances(self) -> np.ndarray:
+        return np.array([f.covariance if f.covariance is not None else np.full((2, 2), np.nan) for f in self.fixes])
+
+
+def run_case(world: World, case: Case, samples: list[MatchingSample]) -> MatcherRun:
+    """Run one matcher over all matching samples of ``world``."""
+    matcher = make_matcher(case.name, world.maps, matcher_rng(world.seed, case.label), case.options)
+    fixes = []
+    step_ms = np.empty(len(samples))
+    for i, sample in enumerate(samples):
+        t0 = time.perf_counter()
+        fix = matcher.reset(sample) if i == 0 else matcher.step(sample)
+        step_ms[i] = (time.perf_counter() - t0) * 1e3
+        fixes.append(fix)
+    return MatcherRun(case.label, fixes, step_ms)
+
+
+def score_run(run: MatcherRun, p_true: np.ndarray, *, score_from: int, success_radius_m: float) -> dict:
+    """Per-seed metrics of one run (errors from matching sample ``score_from`` on)."""
+    pos = run.positions[score_from:]
+    truth = p_true[score_from:]
+    err = horizontal_errors(pos, truth)
+    row = summarize_errors(err, success_radius_m=success_radius_m)
+    cov = run.covariances[score_from:]
+    if np.isfinite(cov).all():
+        row.update(consistency(pos, cov, truth))
+    steps = run.step_ms[1:] if len(run.step_ms) > 1 else run.step_ms
+    row["step_ms_median"] = float(np.median(steps))
+    row["step_ms_p95"] = float(np.percentile(steps, 95))
+    row["diverged_steps"] = int(sum(bool(f.diagnostics.get("diverged", False)) for f in run.fixes))
+    row["fixes"] = len(run.fixes)
+    return row
+
+
+def run_task(config: ScenarioConfig, seed: int, cases: tuple[Case, ...], score_from: int = DEFAULT_SCORE_FROM):
+    """Build the world of ``(config, seed)`` and run every case; returns rows, tracks and the bound."""
+    from gravnav.experiment.bound import accuracy_bounds
+
+    world = build_world(config, seed)
+    samples = world.matching_samples()
+    t = np.array([s.t for s in samples])
+    p_true = world.truth_at(t)
+    rows, tracks = {}, {"t": t, "truth": p_true, "ins": np.array([s.p_ins for s in samples])}
+    for case in cases:
+        run = run_case(world, case, samples)
+        rows[case.label] = score_run(run, p_true, score_from=score_from, success_radius_m=config.experiment.success_radius_m)
+        tracks[case.label] = run.positions
+        tracks[case.label + ".cov"] = run.covariances
+    bounds = accuracy_bounds(world, samples, score_from=score_from)
+    return {"scenario": config.name, "seed": int(seed), "rows": rows, "bounds": bounds, "tracks": tracks}
+
+
+def default_workers() -> int:
+    """Worker processes: the machine's cores (at most 2 on the reference machine), 1 in a worker."""
+    return max(1, min(os.cpu_count() or 1, int(os.environ.get("GRAVNAV_WORKERS", os.cpu_count() or 1))))
+
+
+def run_tasks(tasks: list[tuple[ScenarioConfig, int, tuple[Case, ...]]], *, workers: int | None = None, progress=None):
+    """Run tasks (in a process pool when ``workers > 1``); results in task order.
+
+    ``progress`` is called with each finished task's result (for a progress bar).
+    """
+    workers = default_workers() if workers is None else workers
+    results = []
+    if workers <= 1 or len(tasks) <= 1:
+        for cfg, seed, cases in tasks:
+            r = run_task(cfg, seed, cases)
+            results.append(r)
+            if progress:
+                progress(r)
+        return results
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        futures = [pool.submit(run_task, cfg, seed, cases) for cfg, seed, cases in tasks]
+        for fut in futures:
+            r = fut.result()
+            results.append(r)
+            if progress:
+                progress(r)
+    return results

@@ -1,0 +1,84 @@
+"""The streaming matcher interface (ALGORITHM.md §5-6).
+
+A matcher is a small object with one verb, :meth:`Matcher.step`. It is created from
+a frozen keyword-only config dataclass, a :class:`~gravnav.maps.pyramid.MultiScaleMap`
+(all scales + suitability) and an injected ``numpy.random.Generator``; it is reset
+with the first matching sample and then fed one :class:`~gravnav.sampling.MatchingSample`
+at a time. Identical inputs and seed give bit-identical outputs.
+
+Failures that belong to the data (NaN measurements, particles off the map,
+degenerate weights) never raise: they are reported in :attr:`Fix.diagnostics`
+(``diverged``, ``on_map``, ...), and the fix falls back to the INS position.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+from gravnav.sampling import MatchingSample
+
+
+@dataclass(frozen=True)
+class Fix:
+    """A matcher's estimate at one matching sample.
+
+    Parameters
+    ----------
+    k : int
+        Matching sample index.
+    t : float
+        Time [s].
+    position : ndarray, shape (2,)
+        Estimated position, east/north [m].
+    covariance : ndarray, shape (2, 2), or None
+        Estimated position error covariance [m^2], when the matcher has one.
+    matched : bool
+        True once the matcher is actually matching (False while it is still
+        collecting its first window and reports the INS position).
+    diagnostics : dict
+        Matcher-specific scalars. Common keys: ``n_eff`` [-], ``search_radius_m``
+        [m], ``suitability`` [-], ``resampled`` [bool], ``diverged`` [bool],
+        ``on_map`` [bool], ``compute_ms`` [ms] (filled by :func:`timed_step`).
+    """
+
+    k: int
+    t: float
+    position: np.ndarray
+    covariance: np.ndarray | None
+    matched: bool
+    diagnostics: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, kw_only=True)
+class MatcherConfig:
+    """Fields shared by every matcher's config."""
+
+
+class Matcher(ABC):
+    """Base class of every matcher.
+
+    Subclasses set ``name`` (the registry name) and ``config_type`` (their frozen
+    config dataclass) and implement :meth:`reset` and :meth:`step`.
+    """
+
+    name: ClassVar[str]
+    config_type: ClassVar[type[MatcherConfig]] = MatcherConfig
+
+    def __init__(self, config: MatcherConfig, maps, rng: np.random.Generator):
+        if not isinstance(config, self.config_type):
+            raise TypeError(f"{type(self).__name__} needs a {self.config_type.__name__}, got {type(config).__name__}")
+        self.config = config
+        self.maps = maps
+        self.rng = rng
+
+    @abstractmethod
+    def reset(self, sample: MatchingSample) -> Fix:
+        """Start from the first matching sample (the initial INS state); returns its fix."""
+
+    @abstractmethod
+    def step(self, sample: MatchingSample) -> Fix:
+        """Consume one matching sample and return the estimate at its time."""

@@ -1,0 +1,209 @@
+"""Raw 1 Hz epochs and the matching samples a matcher consumes (ALGORITHM.md §1, §5).
+
+A *raw epoch* is what the INS and the gravimeter publish at ``sample_rate``. A
+*matching sample* is formed every ``match_interval`` seconds: the gravity is the
+moving average of the raw readings over the interval (``z_k = mean_{t in (t_{k-1},
+t_k]} z(t)``, NaN readings skipped, NaN if none), the INS quantities are taken at
+``t_k``, ``Delta s_k = p_ins(t_k) - p_ins(t_{k-1})`` and ``Q_k`` is the covariance
+of the one-interval change of the INS position error, computed by the matcher's
+*belief* INS error model (never the simulator's object).
+
+The same :class:`MatchingSampler` runs offline and inside the matcher service, so
+both see bit-identical samples.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class RawEpoch:
+    """One 1 Hz epoch of the sensor stream.
+
+    Parameters
+    ----------
+    t : float
+        Time since the start of the run [s].
+    p_ins : ndarray, shape (2,)
+        INS indicated position, east/north [m].
+    v_ins : ndarray, shape (2,)
+        INS indicated velocity, east/north [m/s].
+    P_ins : ndarray, shape (2, 2)
+        INS horizontal position error covariance [m^2].
+    z : float
+        Gravimeter reading of the anomaly [mGal]; NaN when missing.
+    """
+
+    t: float
+    p_ins: np.ndarray
+    v_ins: np.ndarray
+    P_ins: np.ndarray
+    z: float
+
+
+@dataclass(frozen=True)
+class MatchingSample:
+    """One matching sample (ALGORITHM.md §1).
+
+    Parameters
+    ----------
+    k : int
+        Index of the matching sample, 0-based.
+    t : float
+        Time [s].
+    p_ins : ndarray, shape (2,)
+        INS indicated position [m].
+    delta_s : ndarray, shape (2,)
+        INS displacement since the previous matching sample [m] (zero at k = 0).
+    P_ins : ndarray, shape (2, 2)
+        INS horizontal position error covariance [m^2].
+    Q_step : ndarray, shape (2, 2)
+        Covariance of the one-interval change of the INS position error [m^2].
+    z : float
+        Low-passed measured anomaly over the interval [mGal]; NaN when missing.
+    speed : float
+        INS speed over ground over the interval [m/s].
+    dt : float
+        Interval since the previous matching sample [s] (``match_interval`` at k = 0).
+    """
+
+    k: int
+    t: float
+    p_ins: np.ndarray
+    delta_s: np.ndarray
+    P_ins: np.ndarray
+    Q_step: np.ndarray
+    z: float
+    speed: float
+    dt: float
+
+
+class MatchingSampler:
+    """Streaming decimation of raw epochs into matching samples (ALGORITHM.md §1, §5).
+
+    Feed every :class:`RawEpoch` in time order to :meth:`push`; it returns a
+    :class:`MatchingSample` when one is due and ``None`` otherwise.
+
+    * The first epoch (``t_0``) gives sample ``k = 0``: ``z`` = that reading,
+      ``delta_s = 0``, ``Q_step = 0``, ``dt = match_interval_s`` and ``speed`` the
+      INS speed ``|v_ins|`` of that epoch.
+    * Afterwards a sample is emitted at the first epoch with
+      ``t - t_last >= match_interval_s - 1e-9``: ``z`` = mean of the finite raw
+      readings over ``(t_last, t]`` (NaN if none), ``delta_s = p_ins - p_ins,last``,
+      ``dt = t - t_last``, ``speed = |delta_s| / dt``, ``P_ins`` of the epoch, and
+      ``Q_step`` = the increment covariance of an
+      :class:`~gravnav.world.ins.InsCovariancePropagator` on the *belief* model,
+      advanced epoch by epoch with the heading of the earlier epoch's ``v_ins``
+      (held when the INS speed is below 1e-6 m/s) and marked at each sample.
+
+    Parameters
+    ----------
+    belief : gravnav.world.ins.InsErrorModel
+        The matcher's model of the INS (never the simulator's instance).
+    match_interval_s : float
+        Matching interval [s], > 0. Default 60.
+    P0_full : ndarray, shape (12, 12), optional
+        Initial covariance of the belief propagator; default
+        ``belief.initial_covariance()``.
+    """
+
+    def __init__(self, belief, *, match_interval_s: float = 60.0, P0_full=None):
+        from gravnav.world.ins import InsCovariancePropagator
+
+        if not (np.isfinite(match_interval_s) and match_interval_s > 0):
+            raise ValueError(f"match_interval_s must be finite and > 0, got {match_interval_s!r}")
+        self.belief = belief
+        self.match_interval_s = float(match_interval_s)
+        self._propagator = InsCovariancePropagator(belief, P0_full)
+        self._k = 0
+        self._prev: RawEpoch | None = None
+        self._last_t = np.nan
+        self._last_p = None
+        self._heading = 0.0
+        self._z_sum = 0.0
+        self._z_count = 0
+
+    @property
+    def propagator(self):
+        """The belief :class:`~gravnav.world.ins.InsCovariancePropagator` (read it, don't advance it)."""
+        return self._propagator
+
+    def _emit(self, epoch: RawEpoch, *, z, delta_s, Q_step, speed, dt) -> MatchingSample:
+        sample = MatchingSample(
+            k=self._k,
+            t=float(epoch.t),
+            p_ins=np.array(epoch.p_ins, dtype=float),
+            delta_s=np.asarray(delta_s, dtype=float),
+            P_ins=np.array(epoch.P_ins, dtype=float),
+            Q_step=np.asarray(Q_step, dtype=float),
+            z=float(z),
+            speed=float(speed),
+            dt=float(dt),
+        )
+        self._k += 1
+        self._last_t = float(epoch.t)
+        self._last_p = np.array(epoch.p_ins, dtype=float)
+        self._z_sum, self._z_count = 0.0, 0
+        self._propagator.mark()
+        return sample
+
+    def push(self, epoch: RawEpoch) -> MatchingSample | None:
+        """Consume one epoch; return the matching sample it completes, if any."""
+        v = np.asarray(epoch.v_ins, dtype=float)
+        if self._prev is None:
+            self._prev = epoch
+            if np.hypot(v[0], v[1]) > 1e-6:
+                self._heading = float(np.arctan2(v[0], v[1]))
+            return self._emit(
+                epoch,
+                z=epoch.z,
+                delta_s=np.zeros(2),
+                Q_step=np.zeros((2, 2)),
+                speed=np.hypot(v[0], v[1]),
+                dt=self.match_interval_s,
+            )
+        step = float(epoch.t) - float(self._prev.t)
+        if not step > 0:
+            raise ValueError(f"epochs must be strictly increasing in time: t={epoch.t} after t={self._prev.t}")
+        self._propagator.advance(self._heading, step)
+        if np.hypot(v[0], v[1]) > 1e-6:
+            self._heading = float(np.arctan2(v[0], v[1]))
+        self._prev = epoch
+        if np.isfinite(epoch.z):
+            self._z_sum += float(epoch.z)
+            self._z_count += 1
+        dt = float(epoch.t) - self._last_t
+        if dt < self.match_interval_s - 1e-9:
+            return None
+        delta_s = np.asarray(epoch.p_ins, dtype=float) - self._last_p
+        z = self._z_sum / self._z_count if self._z_count else np.nan
+        return self._emit(
+            epoch,
+            z=z,
+            delta_s=delta_s,
+            Q_step=self._propagator.increment_covariance(),
+            speed=np.hypot(delta_s[0], delta_s[1]) / dt,
+            dt=dt,
+        )
+
+
+def matching_samples(epochs, belief, *, match_interval_s: float = 60.0, P0_full=None) -> list[MatchingSample]:
+    """All matching samples of an epoch sequence, via one :class:`MatchingSampler` (offline == streaming).
+
+    Parameters
+    ----------
+    epochs : iterable of RawEpoch
+        In time order.
+    belief, match_interval_s, P0_full
+        As :class:`MatchingSampler`.
+    """
+    sampler = MatchingSampler(belief, match_interval_s=match_interval_s, P0_full=P0_full)
+    out = []
+    for epoch in epochs:
+        sample = sampler.push(epoch)
+        if sample is not None:
+            out.append(sample)
+    return out

@@ -1,0 +1,1 @@
+"""Scenarios: TOML presets resolved into configs, and the deterministic world they build."""

@@ -1,0 +1,287 @@
+"""Scenario configuration: the world a run simulates (ALGORITHM.md §1-4).
+
+A scenario is a TOML file (the presets ship in ``gravnav/scenario/presets``) with
+the tables ``[map]``, ``[world]``, ``[trajectory]``, ``[ins]``, ``[belief]``,
+``[gravimeter]``, ``[sampling]`` and ``[experiment]``; every field has the default
+of ALGORITHM.md and an error in any field names it (``trajectory.speed_kn: ...``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+from gravnav.configio import ConfigError, from_dict, load_toml, merge, to_dict
+from gravnav.world.gravimeter import GravimeterModel
+from gravnav.world.ins import InsGrade
+
+PRESET_PACKAGE = "gravnav.scenario.presets"
+
+
+@dataclass(frozen=True, kw_only=True)
+class MapConfig:
+    """The reference map and its pyramid.
+
+    Parameters
+    ----------
+    source : str
+        A grid file name (found through the data path) or path, or ``"synthetic"``.
+    synthetic : {"strong", "flat", "striped"} or None
+        The synthetic field type when ``source = "synthetic"``.
+    seed : int
+        Seed of the synthetic geography (fixed per scenario, not per run).
+    nx, ny : int
+        Synthetic grid size [cells].
+    spacing_m : float
+        Synthetic grid spacing [m].
+    region : [lon_min, lon_max, lat_min, lat_max] or None
+        Geographic crop of a real grid [deg] (required for global grids).
+    grid_spacing_m : float or None
+        Local metric grid spacing of a projected real grid [m]; None = native.
+    method : {"bilinear", "bicubic"}
+        Interpolation method.
+    n_scales : int
+        Pyramid scales S.
+    scale_sigmas_cells : list of float
+        Gaussian low-pass sigma of the coarser scales, coarse first [cells].
+    suit_window : int
+        Suitability window [cells].
+    """
+
+    source: str = "AK_gulf_grav.nc"
+    synthetic: Literal["strong", "flat", "striped"] | None = None
+    seed: int = 0
+    nx: int = 300
+    ny: int = 300
+    spacing_m: float = 500.0
+    region: tuple[float, float, float, float] | None = None
+    grid_spacing_m: float | None = None
+    method: Literal["bilinear", "bicubic"] = "bilinear"
+    n_scales: int = 3
+    scale_sigmas_cells: tuple[float, ...] = (4.0, 2.0)
+    suit_window: int = 9
+
+    def __post_init__(self):
+        if self.source == "synthetic" and self.synthetic is None:
+            raise ConfigError("map.synthetic: required when map.source = 'synthetic' (strong, flat or striped)")
+        if self.n_scales < 1:
+            raise ConfigError(f"map.n_scales: must be >= 1, got {self.n_scales}")
+        if len(self.scale_sigmas_cells) != self.n_scales - 1:
+            raise ConfigError(
+                f"map.scale_sigmas_cells: needs n_scales - 1 = {self.n_scales - 1} values, got {len(self.scale_sigmas_cells)}"
+            )
+        if self.nx < 16 or self.ny < 16 or self.spacing_m <= 0:
+            raise ConfigError("map.nx/ny/spacing_m: a synthetic grid needs at least 16 x 16 cells and a positive spacing")
+
+
+@dataclass(frozen=True, kw_only=True)
+class WorldConfig:
+    """How the truth field differs from the matcher's map (ALGORITHM.md §2).
+
+    Parameters
+    ----------
+    map_error_sigma_mgal : float
+        Standard deviation of the correlated map-error field [mGal].
+    map_error_correlation_m : float
+        Its correlation length [m].
+    datum_offset_mgal : float
+        Constant offset truth - map [mGal].
+    """
+
+    map_error_sigma_mgal: float = 1.0
+    map_error_correlation_m: float = 5000.0
+    datum_offset_mgal: float = 0.0
+
+    def __post_init__(self):
+        if self.map_error_sigma_mgal < 0:
+            raise ConfigError("world.map_error_sigma_mgal: must be >= 0")
+        if self.map_error_correlation_m <= 0:
+            raise ConfigError("world.map_error_correlation_m: must be > 0")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrajectoryConfig:
+    """The true track.
+
+    Parameters
+    ----------
+    kind : {"lawnmower", "waypoints"}
+    start : [east, north] or [lon, lat]
+        Start of the track: metres in the map frame, or degrees (``start_frame``).
+    start_frame : {"map", "lonlat"}
+        How ``start`` is given; "lonlat" needs a geographic map.
+    heading_deg : float
+        Direction of the first leg [deg, clockwise from north].
+    leg_length_km, leg_spacing_km : float
+        Lawnmower leg length and spacing [km].
+    speed_kn : float
+        Speed over ground [kn] (4-6 kn in the paper).
+    duration_h : float
+        Duration [h].
+    turn_radius_m : float or None
+        Turn radius [m]; None = half the leg spacing.
+    waypoints_m : list of [east, north]
+        Waypoints in the map frame [m] for ``kind = "waypoints"``.
+    """
+
+    kind: Literal["lawnmower", "waypoints"] = "lawnmower"
+    start: tuple[float, float] = (0.0, 0.0)
+    start_frame: Literal["map", "lonlat"] = "map"
+    heading_deg: float = 90.0
+    leg_length_km: float = 20.0
+    leg_spacing_km: float = 3.0
+    speed_kn: float = 5.0
+    duration_h: float = 8.0
+    turn_radius_m: float | None = None
+    waypoints_m: tuple[tuple[float, float], ...] = ()
+
+    def __post_init__(self):
+        if not 0 < self.speed_kn <= 30:
+            raise ConfigError(f"trajectory.speed_kn: must be in (0, 30], got {self.speed_kn}")
+        if self.duration_h <= 0:
+            raise ConfigError(f"trajectory.duration_h: must be > 0, got {self.duration_h}")
+        if self.kind == "lawnmower" and (self.leg_length_km <= 0 or self.leg_spacing_km <= 0):
+            raise ConfigError("trajectory.leg_length_km/leg_spacing_km: must be > 0")
+        if self.kind == "waypoints" and len(self.waypoints_m) < 2:
+            raise ConfigError("trajectory.waypoints_m: needs at least two waypoints for kind = 'waypoints'")
+
+
+@dataclass(frozen=True, kw_only=True)
+class SamplingConfig:
+    """Rates (ALGORITHM.md §1).
+
+    Parameters
+    ----------
+    sample_rate_hz : float
+        Raw INS / gravimeter rate [Hz].
+    match_interval_s : float
+        Interval between matching samples [s].
+    """
+
+    sample_rate_hz: float = 1.0
+    match_interval_s: float = 60.0
+
+    def __post_init__(self):
+        if self.sample_rate_hz <= 0:
+            raise ConfigError("sampling.sample_rate_hz: must be > 0")
+        if self.match_interval_s * self.sample_rate_hz < 1:
+            raise ConfigError("sampling.match_interval_s: must span at least one raw sample")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ExperimentConfig:
+    """What to run on the scenario by default.
+
+    Parameters
+    ----------
+    matchers : list of str
+        Matcher names (registry or plugins).
+    seeds : int
+        Monte Carlo runs (seeds ``seed0 .. seed0 + seeds - 1``).
+    seed0 : int
+        First seed.
+    success_radius_m : float
+        Matching success radius [m].
+    matcher_options : table of tables
+        Per-matcher config overrides, e.g. ``[experiment.matcher_options.pf] n_particles = 500``.
+    """
+
+    matchers: tuple[str, ...] = ("ins", "tercom", "iccp", "sitan", "pf", "pc-mapf-gm")
+    seeds: int = 10
+    seed0: int = 0
+    success_radius_m: float = 500.0
+    matcher_options: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.seeds < 1:
+            raise ConfigError("experiment.seeds: must be >= 1")
+        if not self.matchers:
+            raise ConfigError("experiment.matchers: needs at least one matcher")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ScenarioConfig:
+    """A whole scenario; see the module docstring."""
+
+    name: str = "custom"
+    description: str = ""
+    map: MapConfig = field(default_factory=MapConfig)
+    world: WorldConfig = field(default_factory=WorldConfig)
+    trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
+    ins: InsGrade = field(default_factory=InsGrade)
+    belief: InsGrade | None = None
+    gravimeter: GravimeterModel = field(default_factory=GravimeterModel)
+    sampling: SamplingConfig = field(default_factory=SamplingConfig)
+    experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
+
+    @property
+    def belief_grade(self) -> InsGrade:
+        """The matcher's belief about the INS grade (defaults to a copy of the true grade)."""
+        return self.belief if self.belief is not None else dataclasses.replace(self.ins)
+
+    def to_dict(self) -> dict:
+        return to_dict(self)
+
+
+def preset_names() -> list[str]:
+    """Names of the scenario presets shipped with gravnav."""
+    files = resources.files(PRESET_PACKAGE).iterdir()
+    return sorted(f.name[:-5] for f in files if f.name.endswith(".toml"))
+
+
+def _preset_dict(name: str, seen: tuple[str, ...] = ()) -> dict:
+    if name not in preset_names():
+        raise ConfigError(f"scenario: unknown preset {name!r}; available: {', '.join(preset_names())}")
+    if name in seen:
+        raise ConfigError(f"scenario: preset inheritance cycle {' -> '.join((*seen, name))}")
+    text = resources.files(PRESET_PACKAGE).joinpath(f"{name}.toml").read_bytes()
+    import tomllib
+
+    data = tomllib.loads(text.decode())
+    base = data.pop("inherits", None)
+    if base:
+        data = merge(_preset_dict(base, (*seen, name)), data)
+    return data
+
+
+def scenario_dict(name_or_path: str | Path) -> dict:
+    """The raw (merged) dict of a preset name or a TOML file path (``inherits`` resolved)."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        if not p.exists():
+            raise ConfigError(f"scenario: no such file {p}")
+        data = load_toml(p)
+        base = data.pop("inherits", None)
+        return merge(_preset_dict(base), data) if base else data
+    return _preset_dict(str(name_or_path))
+
+
+def load_scenario(name_or_path: str | Path, overrides: dict | None = None) -> ScenarioConfig:
+    """Resolve a preset name or TOML file (plus dotted-dict overrides) into a :class:`ScenarioConfig`."""
+    data = scenario_dict(name_or_path)
+    if overrides:
+        data = merge(data, overrides)
+    return from_dict(ScenarioConfig, data)
+
+
+def parse_override(text: str) -> dict:
+    """``"trajectory.speed_kn=4.5"`` -> ``{"trajectory": {"speed_kn": 4.5}}`` (value parsed as TOML)."""
+    import tomllib
+
+    if "=" not in text:
+        raise ConfigError(f"override {text!r}: expected FIELD=VALUE, e.g. trajectory.duration_h=2")
+    key, value = text.split("=", 1)
+    try:
+        parsed = tomllib.loads(f"v = {value.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        parsed = value.strip()
+    out: dict = {}
+    node = out
+    parts = key.strip().split(".")
+    for part in parts[:-1]:
+        node = node.setdefault(part, {})
+    node[parts[-1]] = parsed
+    return out

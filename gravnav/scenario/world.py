@@ -1,0 +1,189 @@
+"""The deterministic world a scenario builds for one seed (ALGORITHM.md §2).
+
+``build_world(config, seed)`` draws, from independent child streams of
+``numpy.random.SeedSequence(seed)``:
+
+1. the truth field = reference map + correlated map error (+ datum offset);
+2. the INS errors along the true track (the simulator's own error model);
+3. the gravimeter noise, z = truth(p_true) + v.
+
+The reference map, its pyramid and suitability depend on the scenario only and
+are built once per process. The matchers see the reference map, never the truth.
+Each matcher gets its own generator from :func:`matcher_rng` (seed and name), so a
+matcher's stream of random numbers is the same offline and inside a service.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Iterator
+
+import numpy as np
+
+from gravnav.configio import ConfigError
+from gravnav.conventions import knots_to_ms
+from gravnav.maps.grid import GravityMap
+from gravnav.maps.pyramid import MultiScaleMap, build_pyramid
+from gravnav.maps.suitability import SuitabilityConfig
+from gravnav.maps import synthetic
+from gravnav.sampling import MatchingSample, MatchingSampler, RawEpoch
+from gravnav.scenario.config import MapConfig, ScenarioConfig
+from gravnav.world.ins import InsErrorModel, InsSolution, simulate_ins
+from gravnav.world.trajectory import Trajectory, lawnmower_for_duration, waypoint_track
+
+#: Latitude assumed for a synthetic map without geographic frame [deg].
+SYNTHETIC_LATITUDE_DEG = 30.0
+
+
+def matcher_rng(seed: int, name: str) -> np.random.Generator:
+    """The generator a matcher ``name`` gets in run ``seed`` (stable across processes)."""
+    return np.random.default_rng(np.random.SeedSequence([int(seed), zlib.crc32(name.encode())]))
+
+
+@lru_cache(maxsize=8)
+def reference_maps(cfg: MapConfig) -> MultiScaleMap:
+    """The matcher's reference map with its pyramid and suitability (cached per process)."""
+    if cfg.source == "synthetic":
+        rng = np.random.default_rng(cfg.seed)
+        make = {"strong": synthetic.strong_field, "flat": synthetic.flat_field, "striped": synthetic.striped_field}
+        ref = make[cfg.synthetic](rng, nx=cfg.nx, ny=cfg.ny, spacing_m=cfg.spacing_m)
+    else:
+        from gravnav.maps.readers import read_map
+
+        kwargs = {}
+        if cfg.region is not None:
+            kwargs["region"] = cfg.region
+        if cfg.grid_spacing_m is not None:
+            kwargs["spacing_m"] = cfg.grid_spacing_m
+        ref = read_map(cfg.source, **kwargs)
+    if ref.method != cfg.method:
+        ref = GravityMap(ref.values, ref.x0, ref.y0, ref.dx, ref.dy, ref.frame, ref.name, cfg.method)
+    return build_pyramid(
+        ref,
+        n_scales=cfg.n_scales,
+        sigmas_cells=cfg.scale_sigmas_cells,
+        suitability=SuitabilityConfig(window_cells=cfg.suit_window),
+    )
+
+
+def latitude_of(ref: GravityMap) -> float:
+    """Latitude of the map origin [deg] (the INS error model needs one)."""
+    return float(ref.frame.lat0) if ref.frame is not None else SYNTHETIC_LATITUDE_DEG
+
+
+def build_trajectory(config: ScenarioConfig, ref: GravityMap) -> Trajectory:
+    """The true track of a scenario, in the map frame."""
+    tc = config.trajectory
+    if tc.start_frame == "lonlat":
+        if ref.frame is None:
+            raise ConfigError("trajectory.start_frame: 'lonlat' needs a geographic map; this map has no frame")
+        start = np.array(ref.frame.forward(*tc.start), dtype=float)
+    else:
+        start = np.array(tc.start, dtype=float)
+    speed = knots_to_ms(tc.speed_kn)
+    dt = 1.0 / config.sampling.sample_rate_hz
+    duration = tc.duration_h * 3600.0
+    if tc.kind == "lawnmower":
+        traj = lawnmower_for_duration(
+            duration,
+            origin=start,
+            leg_length_m=tc.leg_length_km * 1000.0,
+            leg_spacing_m=tc.leg_spacing_km * 1000.0,
+            heading_deg=tc.heading_deg,
+            speed_ms=speed,
+            dt=dt,
+            turn_radius_m=tc.turn_radius_m,
+        )
+    else:
+        pts = start + np.asarray(tc.waypoints_m, dtype=float)
+        traj = waypoint_track(pts, speed_ms=speed, dt=dt, turn_radius_m=tc.turn_radius_m or 500.0)
+    if not ref.contains(traj.p).all():
+        raise ConfigError(
+            f"trajectory: the track leaves the reference map {ref.name!r} "
+            f"(extent x {ref.extent[0]:.0f}..{ref.extent[1]:.0f} m, y {ref.extent[2]:.0f}..{ref.extent[3]:.0f} m)"
+        )
+    return traj
+
+
+@dataclass(frozen=True, eq=False)
+class World:
+    """Everything one seeded run of a scenario contains.
+
+    Attributes
+    ----------
+    config : ScenarioConfig
+    seed : int
+    maps : MultiScaleMap
+        The matcher's reference map (all scales + suitability).
+    truth : GravityMap
+        The field the gravimeter measures (reference + map error + offset).
+    trajectory : Trajectory
+        The true track.
+    ins : InsSolution
+        The INS indicated track, velocity and propagated covariance.
+    z : ndarray, shape (K,)
+        Gravimeter readings at the raw rate [mGal].
+    """
+
+    config: ScenarioConfig
+    seed: int
+    maps: MultiScaleMap
+    truth: GravityMap
+    trajectory: Trajectory
+    ins: InsSolution
+    z: np.ndarray
+
+    @property
+    def reference(self) -> GravityMap:
+        return self.maps.finest
+
+    def raw_epochs(self) -> Iterator[RawEpoch]:
+        """The 1 Hz sensor stream in time order."""
+        ins = self.ins
+        for i in range(len(ins.t)):
+            yield RawEpoch(t=float(ins.t[i]), p_ins=ins.p_ins[i], v_ins=ins.v_ins[i], P_ins=ins.P_ins[i], z=float(self.z[i]))
+
+    def belief_model(self) -> InsErrorModel:
+        """A fresh belief INS error model for a matcher (never the simulator's object)."""
+        return InsErrorModel(self.config.belief_grade, latitude_of(self.reference))
+
+    def sampler(self) -> MatchingSampler:
+        """A fresh streaming sampler with the belief model and the scenario's interval."""
+        return MatchingSampler(self.belief_model(), match_interval_s=self.config.sampling.match_interval_s)
+
+    def matching_samples(self) -> list[MatchingSample]:
+        """All matching samples of the run, formed by the same streaming sampler a service uses."""
+        sampler = self.sampler()
+        out = []
+        for epoch in self.raw_epochs():
+            s = sampler.push(epoch)
+            if s is not None:
+                out.append(s)
+        return out
+
+    def truth_at(self, t: np.ndarray) -> np.ndarray:
+        """True positions at times ``t`` [s] (raw epochs), shape (len(t), 2) [m]."""
+        idx = np.searchsorted(self.trajectory.t, np.asarray(t) - 1e-9)
+        return self.trajectory.p[idx]
+
+
+def build_world(config: ScenarioConfig, seed: int) -> World:
+    """Build the seeded world of ``config`` (deterministic in ``seed``)."""
+    maps = reference_maps(config.map)
+    ref = maps.finest
+    traj = build_trajectory(config, ref)
+    ss_map, ss_ins, ss_grav = np.random.SeedSequence(int(seed)).spawn(3)
+    w = config.world
+    truth = synthetic.truth_field(
+        ref,
+        np.random.default_rng(ss_map),
+        error_sigma_mgal=w.map_error_sigma_mgal,
+        correlation_m=w.map_error_correlation_m,
+        datum_offset_mgal=w.datum_offset_mgal,
+    )
+    world_ins = InsErrorModel(config.ins, latitude_of(ref))
+    ins = simulate_ins(traj, world_ins, np.random.default_rng(ss_ins))
+    z = config.gravimeter.measure(truth.interp(traj.p), traj.t, np.random.default_rng(ss_grav))
+    return World(config=config, seed=int(seed), maps=maps, truth=truth, trajectory=traj, ins=ins, z=z)

@@ -1,0 +1,189 @@
+"""Shared helpers for the matcher tests: a small synthetic world and its matching samples.
+
+The world (never the matchers' belief): a smooth truth track on a synthetic field,
+measurements ``z = truth map(p_true) + white noise`` where the truth map is the
+reference map plus a spatially correlated map error (ALGORITHM.md §2), and an INS
+whose position error either drifts smoothly (a slow bias drift plus a Schuler-like
+sinusoid, a few hundred m per hour: ``ins="smooth"``) or is a random walk with
+exactly the covariance the matchers are told (``ins="random_walk"``: the consistent
+case for statistical checks). The samples carry ``Delta s_k`` from the INS
+positions, a growing ``P_INS,k`` and ``Q_step = q_sigma_m^2 I``.
+
+Owned jointly by the matcher tests: append, do not change existing signatures.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from gravnav.conventions import KNOT
+from gravnav.maps.grid import GravityMap
+from gravnav.sampling import MatchingSample
+
+try:  # the real pyramid when it exists
+    from gravnav.maps.pyramid import MultiScaleMap as _MultiScaleMap
+except ImportError:  # pragma: no cover - depends on the state of the tree
+    _MultiScaleMap = None
+
+
+@dataclass(frozen=True, eq=False)
+class StandInMultiScaleMap:
+    """The attributes of ``gravnav.maps.pyramid.MultiScaleMap`` the matchers use."""
+
+    scales: tuple
+    suitability: tuple
+    sigmas_cells: tuple
+
+    @property
+    def finest(self) -> GravityMap:
+        return self.scales[-1]
+
+    @property
+    def n_scales(self) -> int:
+        return len(self.scales)
+
+    def along_track_sigma_samples(self, s: int, spacing_m: float) -> float:
+        """Scale ``s``'s low-pass sigma converted to matching samples of spacing ``spacing_m`` [m]."""
+        return float(self.sigmas_cells[s]) * self.scales[s].cell_size / float(spacing_m)
+
+
+def multiscale(m: GravityMap, *, sigmas_cells=(4.0, 2.0), suitability_value: float | None = None):
+    """A 3-scale pyramid of ``m`` (coarse .. fine) with suitability per scale.
+
+    ``suitability_value`` fixes A(p) to that constant on every scale (e.g. a low
+    value for a flat field); ``None`` computes it with
+    :func:`gravnav.maps.suitability.suitability` (no disk cache).
+    """
+    sig = tuple(float(s) for s in sigmas_cells) + (0.0,)
+    scales = tuple(
+        m.with_values(ndimage.gaussian_filter(m.values, s, mode="nearest"), name=f"{m.name}-s{k}") if s > 0 else m
+        for k, s in enumerate(sig)
+    )
+    if suitability_value is None:
+        from gravnav.maps.suitability import suitability
+
+        suit = tuple(suitability(s, cache=False) for s in scales)
+    else:
+        suit = tuple(s.with_values(np.full(s.shape, float(suitability_value))) for s in scales)
+    cls = _MultiScaleMap if _MultiScaleMap is not None else StandInMultiScaleMap
+    return cls(scales=scales, suitability=suit, sigmas_cells=sig)
+
+
+@dataclass(frozen=True, eq=False)
+class World:
+    """A simulated run: the maps the matchers see and the matching samples."""
+
+    maps: object
+    reference: GravityMap
+    truth: GravityMap
+    p_true: np.ndarray  # (K, 2) [m]
+    p_ins: np.ndarray  # (K, 2) [m]
+    samples: list
+
+
+def smooth_track(n: int, *, start=(-12000.0, -9000.0), heading_rad=0.9, speed_kn=5.0, dt=60.0, wiggle_rad=0.6):
+    """A smooth, gently weaving track of ``n`` matching samples [m] (heading cw from north)."""
+    v = speed_kn * KNOT
+    t = dt * np.arange(n)
+    psi = heading_rad + wiggle_rad * np.sin(2 * np.pi * t / (n * dt / 1.5))
+    step = v * dt * np.stack([np.sin(psi), np.cos(psi)], axis=-1)
+    step[0] = 0.0
+    return np.asarray(start, dtype=float) + np.cumsum(step, axis=0)
+
+
+def make_world(
+    field: str = "strong",
+    *,
+    seed: int = 0,
+    n_samples: int = 180,
+    nx: int = 100,
+    ny: int = 100,
+    spacing_m: float = 500.0,
+    speed_kn: float = 5.0,
+    dt: float = 60.0,
+    ins: str = "smooth",
+    drift_m_per_h: float = 300.0,
+    schuler_amp_m: float = 150.0,
+    p0_sigma_m: float = 30.0,
+    p_growth_m_per_h: float = 400.0,
+    q_sigma_m: float = 15.0,
+    sigma_g_mgal: float = 0.5,
+    map_error_mgal: float = 0.5,
+    map_error_corr_m: float = 5000.0,
+    suitability_value: float | None = None,
+    track_start=(-12000.0, -9000.0),
+) -> World:
+    """A reproducible world on a synthetic field (``"strong"``, ``"flat"`` or ``"striped"``).
+
+    ``ins="smooth"``: ``e(t) = d t + a (sin(w t), 1 - cos(w t))`` rotated by a random
+    angle, ``|d| = drift_m_per_h``, Schuler period 84.4 min; ``P_INS = (p0 +
+    growth t)^2 I``. ``ins="random_walk"``: ``e_0 ~ N(0, p0^2 I)``, ``e_k = e_{k-1} +
+    N(0, q^2 I)``, ``P_INS,k = (p0^2 + k q^2) I`` (consistent with the matchers' model).
+    """
+    from gravnav.maps import synthetic
+
+    rng = np.random.default_rng(seed)
+    gen = {"strong": synthetic.strong_field, "flat": synthetic.flat_field, "striped": synthetic.striped_field}[field]
+    ref = gen(rng, nx=nx, ny=ny, spacing_m=spacing_m)
+    truth = synthetic.truth_field(ref, rng, error_sigma_mgal=map_error_mgal, correlation_m=map_error_corr_m)
+    maps = multiscale(ref, suitability_value=suitability_value)
+
+    p_true = smooth_track(n_samples, start=track_start, speed_kn=speed_kn, dt=dt)
+    t = dt * np.arange(n_samples)
+    if ins == "smooth":
+        w = 2 * np.pi / (84.4 * 60.0)
+        e = np.stack([drift_m_per_h * t / 3600.0 + schuler_amp_m * np.sin(w * t), schuler_amp_m * (1 - np.cos(w * t))], axis=-1)
+        th = rng.uniform(0, 2 * np.pi)
+        rot = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+        e = e @ rot.T
+        sig = p0_sigma_m + p_growth_m_per_h * t / 3600.0
+        P = sig[:, None, None] ** 2 * np.eye(2)
+    elif ins == "random_walk":
+        steps = rng.normal(0.0, q_sigma_m, (n_samples, 2))
+        steps[0] = rng.normal(0.0, p0_sigma_m, 2)
+        e = np.cumsum(steps, axis=0)
+        P = (p0_sigma_m**2 + q_sigma_m**2 * np.arange(n_samples))[:, None, None] * np.eye(2)
+    else:
+        raise ValueError(f"ins must be 'smooth' or 'random_walk', got {ins!r}")
+    p_ins = p_true + e
+    z = truth.interp(p_true) + rng.normal(0.0, sigma_g_mgal, n_samples)
+    Q = q_sigma_m**2 * np.eye(2)
+    samples = []
+    for k in range(n_samples):
+        ds = p_ins[k] - p_ins[k - 1] if k > 0 else np.zeros(2)
+        speed = float(np.hypot(*ds) / dt) if k > 0 else speed_kn * KNOT
+        samples.append(
+            MatchingSample(
+                k=k, t=float(t[k]), p_ins=p_ins[k].copy(), delta_s=ds, P_ins=P[k].copy(), Q_step=Q.copy(),
+                z=float(z[k]), speed=speed, dt=dt,
+            )
+        )
+    return World(maps=maps, reference=ref, truth=truth, p_true=p_true, p_ins=p_ins, samples=samples)
+
+
+def run_matcher(matcher, samples) -> list:
+    """Feed ``samples`` to ``matcher`` (reset with the first) and return the fixes."""
+    fixes = [matcher.reset(samples[0])]
+    fixes.extend(matcher.step(s) for s in samples[1:])
+    return fixes
+
+
+def horizontal_errors(fixes, p_true) -> np.ndarray:
+    """``|p_hat_k - p_true,k|`` [m] for every fix."""
+    pos = np.array([f.position for f in fixes])
+    return np.hypot(*(pos - p_true[: len(pos)]).T)
+
+
+def rmse_matched(fixes, p_true, p_ins=None) -> tuple[float, float]:
+    """RMSE of the matcher and of the INS over the matched fixes [m]."""
+    e = horizontal_errors(fixes, p_true)
+    matched = np.array([f.matched for f in fixes])
+    r = float(np.sqrt(np.mean(e[matched] ** 2)))
+    if p_ins is None:
+        return r, float("nan")
+    e_ins = np.hypot(*(p_ins - p_true).T)[: len(fixes)]
+    return r, float(np.sqrt(np.mean(e_ins[matched] ** 2)))

@@ -1,0 +1,114 @@
+"""GravityMap: exact interpolation cases, gradients, coverage, vectorization."""
+
+import numpy as np
+import pytest
+
+from gravnav.maps.grid import GravityMap
+
+
+def quadratic_map(method="bilinear"):
+    x = np.arange(12.0) * 100.0
+    y = np.arange(9.0) * 50.0
+    X, Y = np.meshgrid(x, y)
+    v = 2e-3 * X + 3e-3 * Y + 0.5e-6 * X**2 - 1e-6 * X * Y
+    return GravityMap(v, 0.0, 0.0, 100.0, 50.0, method=method)
+
+
+def quad(p):
+    x, y = p[..., 0], p[..., 1]
+    return 2e-3 * x + 3e-3 * y + 0.5e-6 * x**2 - 1e-6 * x * y
+
+
+def test_nodes_are_reproduced_exactly():
+    m = quadratic_map()
+    X, Y = np.meshgrid(m.x, m.y)
+    p = np.stack([X, Y], axis=-1)
+    for method in ("bilinear", "bicubic"):
+        np.testing.assert_allclose(m.interp(p, method), m.values, atol=1e-12)
+
+
+def test_bilinear_is_exact_for_bilinear_functions():
+    x = np.arange(5.0) * 10
+    X, Y = np.meshgrid(x, x)
+    m = GravityMap(1 + 2 * X + 3 * Y + 0.1 * X * Y, 0, 0, 10, 10)
+    p = np.random.default_rng(1).uniform(0, 40, (1000, 2))
+    exact = 1 + 2 * p[:, 0] + 3 * p[:, 1] + 0.1 * p[:, 0] * p[:, 1]
+    np.testing.assert_allclose(m.interp(p), exact, rtol=1e-12)
+    g = m.gradient(p)
+    np.testing.assert_allclose(g[:, 0], 2 + 0.1 * p[:, 1], rtol=1e-10)
+    np.testing.assert_allclose(g[:, 1], 3 + 0.1 * p[:, 0], rtol=1e-10)
+
+
+def test_bicubic_is_exact_for_quadratics_in_the_interior():
+    m = quadratic_map("bicubic")
+    p = np.random.default_rng(2).uniform([100, 50], [1000, 350], (2000, 2))
+    np.testing.assert_allclose(m.interp(p), quad(p), atol=1e-10)
+    # analytic gradient of the quadratic
+    g = m.gradient(p)
+    np.testing.assert_allclose(g[:, 0], 2e-3 + 1e-6 * p[:, 0] - 1e-6 * p[:, 1], atol=1e-12)
+    np.testing.assert_allclose(g[:, 1], 3e-3 - 1e-6 * p[:, 0], atol=1e-12)
+
+
+@pytest.mark.parametrize("method", ["bilinear", "bicubic"])
+def test_gradient_matches_finite_differences(method):
+    rng = np.random.default_rng(3)
+    m = GravityMap(rng.normal(size=(30, 40)), -500.0, 200.0, 250.0, 300.0, method=method)
+    p = rng.uniform([0, 600], [9000, 8000], (500, 2))
+    h = 1e-3
+    g = m.gradient(p)
+    fdx = (m.interp(p + [h, 0]) - m.interp(p - [h, 0])) / (2 * h)
+    fdy = (m.interp(p + [0, h]) - m.interp(p - [0, h])) / (2 * h)
+    np.testing.assert_allclose(g[:, 0], fdx, rtol=1e-4, atol=1e-8)
+    np.testing.assert_allclose(g[:, 1], fdy, rtol=1e-4, atol=1e-8)
+
+
+def test_outside_coverage_is_nan_and_nan_nodes_propagate():
+    v = np.ones((5, 5))
+    v[2, 2] = np.nan
+    m = GravityMap(v, 0, 0, 1, 1)
+    p = np.array([[-0.01, 1], [1, 4.01], [0.5, 0.5], [2.2, 2.2], [4, 4]])
+    out = m.interp(p)
+    assert np.isnan(out[0]) and np.isnan(out[1]) and np.isnan(out[3])
+    assert out[2] == 1.0 and out[4] == 1.0
+    assert m.contains(p).tolist() == [False, False, True, True, True]
+    assert np.isnan(m.gradient(p[:1])).all()
+
+
+def test_shapes_broadcast_over_leading_axes():
+    m = quadratic_map()
+    p = np.zeros((3, 4, 5, 2)) + [150.0, 75.0]
+    assert m.interp(p).shape == (3, 4, 5)
+    assert m.gradient(p).shape == (3, 4, 5, 2)
+    with pytest.raises(ValueError, match="shape"):
+        m.interp(np.zeros((4, 3)))
+
+
+def test_rows_run_south_to_north():
+    v = np.array([[0.0, 0.0], [10.0, 10.0]])  # north row is 10
+    m = GravityMap(v, 0, 0, 1000, 1000)
+    assert m.interp(np.array([500.0, 900.0])) == pytest.approx(9.0)
+    assert m.gradient(np.array([500.0, 500.0]))[1] == pytest.approx(0.01)
+
+
+def test_invalid_grids_are_rejected():
+    with pytest.raises(ValueError, match="2-D"):
+        GravityMap(np.zeros(5), 0, 0, 1, 1)
+    with pytest.raises(ValueError, match="spacing"):
+        GravityMap(np.zeros((3, 3)), 0, 0, -1, 1)
+    with pytest.raises(ValueError, match="method"):
+        GravityMap(np.zeros((3, 3)), 0, 0, 1, 1, method="nearest")
+
+
+def test_content_hash_depends_on_values_and_geometry():
+    m = quadratic_map()
+    assert m.content_hash() == quadratic_map().content_hash()
+    assert m.with_values(m.values + 1e-9).content_hash() != m.content_hash()
+    moved = GravityMap(m.values, 1.0, 0.0, m.dx, m.dy)
+    assert moved.content_hash() != m.content_hash()
+
+
+def test_millions_of_points_vectorized():
+    m = quadratic_map()
+    p = np.random.default_rng(0).uniform([0, 0], [1100, 400], (2_000_000, 2))
+    out = m.interp(p)
+    assert out.shape == (2_000_000,) and np.isfinite(out).all()
