@@ -79,7 +79,7 @@ def cmd_scenario(args) -> int:
 # ---------------------------------------------------------------- experiment
 def run_experiment(preset: str, *, seeds: int | None, seed0: int | None, out: Path, matchers=None, overrides=None,
                    workers=None, quiet=False) -> dict:
-    from gravnav.experiment.presets import load_experiment
+    from gravnav.experiment.plan import load_experiment
     from gravnav.experiment.report import write_report
     from gravnav.experiment.results import build_results, write_results
     from gravnav.experiment.runner import run_tasks

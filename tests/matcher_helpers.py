@@ -59,6 +59,10 @@ def multiscale(m: GravityMap, *, sigmas_cells=(4.0, 2.0), suitability_value: flo
     :func:`gravnav.maps.suitability.suitability` (no disk cache).
     """
     sig = tuple(float(s) for s in sigmas_cells) + (0.0,)
+    if suitability_value is None and _MultiScaleMap is not None:
+        from gravnav.maps.pyramid import build_pyramid
+
+        return build_pyramid(m, n_scales=len(sig), sigmas_cells=sig[:-1], cache=False)
     scales = tuple(
         m.with_values(ndimage.gaussian_filter(m.values, s, mode="nearest"), name=f"{m.name}-s{k}") if s > 0 else m
         for k, s in enumerate(sig)
@@ -116,19 +120,20 @@ def make_world(
     map_error_corr_m: float = 5000.0,
     suitability_value: float | None = None,
     track_start=(-12000.0, -9000.0),
+    field_kwargs: dict | None = None,
 ) -> World:
     """A reproducible world on a synthetic field (``"strong"``, ``"flat"`` or ``"striped"``).
 
     ``ins="smooth"``: ``e(t) = d t + a (sin(w t), 1 - cos(w t))`` rotated by a random
     angle, ``|d| = drift_m_per_h``, Schuler period 84.4 min; ``P_INS = (p0 +
-    growth t)^2 I``. ``ins="random_walk"``: ``e_0 ~ N(0, p0^2 I)``, ``e_k = e_{k-1} +
+    growth t)^2 I``. ``field_kwargs`` go to the field generator. ``ins="random_walk"``: ``e_0 ~ N(0, p0^2 I)``, ``e_k = e_{k-1} +
     N(0, q^2 I)``, ``P_INS,k = (p0^2 + k q^2) I`` (consistent with the matchers' model).
     """
     from gravnav.maps import synthetic
 
     rng = np.random.default_rng(seed)
     gen = {"strong": synthetic.strong_field, "flat": synthetic.flat_field, "striped": synthetic.striped_field}[field]
-    ref = gen(rng, nx=nx, ny=ny, spacing_m=spacing_m)
+    ref = gen(rng, nx=nx, ny=ny, spacing_m=spacing_m, **(field_kwargs or {}))
     truth = synthetic.truth_field(ref, rng, error_sigma_mgal=map_error_mgal, correlation_m=map_error_corr_m)
     maps = multiscale(ref, suitability_value=suitability_value)
 
@@ -187,3 +192,60 @@ def rmse_matched(fixes, p_true, p_ins=None) -> tuple[float, float]:
         return r, float("nan")
     e_ins = np.hypot(*(p_ins - p_true).T)[: len(fixes)]
     return r, float(np.sqrt(np.mean(e_ins[matched] ** 2)))
+
+
+def with_ins_offset(world: World, offset_m, *, sigma_m: float | None = None) -> World:
+    """The same world with a constant INS position error ``offset_m`` [m] added (an initial fix error).
+
+    ``P_INS,k`` grows by ``sigma_m^2 I`` (default ``|offset_m|``), ``Delta s`` is unchanged.
+    """
+    off = np.asarray(offset_m, dtype=float)
+    s2 = float(np.hypot(*off) if sigma_m is None else sigma_m) ** 2
+    samples = [
+        MatchingSample(
+            k=s.k, t=s.t, p_ins=s.p_ins + off, delta_s=s.delta_s.copy(), P_ins=s.P_ins + s2 * np.eye(2),
+            Q_step=s.Q_step.copy(), z=s.z, speed=s.speed, dt=s.dt,
+        )
+        for s in world.samples
+    ]
+    return World(maps=world.maps, reference=world.reference, truth=world.truth, p_true=world.p_true,
+                 p_ins=world.p_ins + off, samples=samples)
+
+
+def rich_field(rng: np.random.Generator, *, nx: int = 100, ny: int = 100, spacing_m: float = 500.0,
+               correlation_m: float = 2500.0, rms_gradient_mgal_per_km: float = 6.0) -> GravityMap:
+    """An isotropic, feature-rich field: Gaussian-correlated noise with a given RMS gradient [mGal/km].
+
+    Its gradient turns in every direction within a few km, so a 1-h window is unambiguous
+    (unlike a few broad seamounts, whose contours a rigid shift can slide along).
+    """
+    from gravnav.maps import synthetic
+
+    s = correlation_m / (math.sqrt(2.0) * spacing_m)
+    e = synthetic.correlated_noise(rng, (ny, nx), (s, s))
+    gy, gx = np.gradient(e, spacing_m)
+    e = e * (rms_gradient_mgal_per_km * 1e-3 / math.sqrt(float(np.mean(gx**2 + gy**2))))
+    x0 = -0.5 * (nx - 1) * spacing_m
+    y0 = -0.5 * (ny - 1) * spacing_m
+    return GravityMap(e, x0, y0, spacing_m, spacing_m, name="rich")
+
+
+def on_field(world: World, ref: GravityMap, *, seed: int = 0, sigma_g_mgal: float = 0.5, map_error_mgal: float = 0.5,
+             map_error_corr_m: float = 5000.0, datum_offset_mgal: float = 0.0,
+             suitability_value: float | None = 0.5) -> World:
+    """The same track and INS as ``world`` over another reference field ``ref``.
+
+    Truth = ref + correlated map error (+ datum offset); ``z = truth(p_true) + N(0, sigma_g^2)``.
+    """
+    from gravnav.maps import synthetic
+
+    rng = np.random.default_rng(seed)
+    truth = synthetic.truth_field(ref, rng, error_sigma_mgal=map_error_mgal, correlation_m=map_error_corr_m)
+    z = truth.interp(world.p_true) + datum_offset_mgal + rng.normal(0.0, sigma_g_mgal, len(world.p_true))
+    samples = [
+        MatchingSample(k=s.k, t=s.t, p_ins=s.p_ins.copy(), delta_s=s.delta_s.copy(), P_ins=s.P_ins.copy(),
+                       Q_step=s.Q_step.copy(), z=float(z[i]), speed=s.speed, dt=s.dt)
+        for i, s in enumerate(world.samples)
+    ]
+    return World(maps=multiscale(ref, suitability_value=suitability_value), reference=ref, truth=truth,
+                 p_true=world.p_true, p_ins=world.p_ins, samples=samples)

@@ -33,7 +33,7 @@ def ordering_note(matchers: dict, paper: dict) -> str:
         return f"The paper's ordering ({' < '.join(theirs)}) is reproduced."
     return (
         f"The paper's ordering ({' < '.join(theirs)}) is **not** reproduced: here "
-        f"{' < '.join(f'{m} ({matchers[m]['rmse_m']:.0f} m)' for m in ours)}. "
+        f"{' < '.join('%s (%.0f m)' % (m, matchers[m]['rmse_m']) for m in ours)}. "
         "The baselines are faithful implementations (ALGORITHM.md §6); see §10 for why an honest "
         "world with a correlated map error and Schuler-correlated INS drift does not give the paper's figures."
     )

@@ -107,7 +107,8 @@ def run_task(config: ScenarioConfig, seed: int, cases: tuple[Case, ...], score_f
         rows[case.label] = score_run(run, p_true, score_from=score_from, success_radius_m=config.experiment.success_radius_m)
         tracks[case.label] = run.positions
         tracks[case.label + ".cov"] = run.covariances
-    bounds = accuracy_bounds(world, samples, score_from=score_from)
+    bounds = accuracy_bounds(world, samples, score_from=score_from, per_sample=True)
+    tracks["pcrlb"] = bounds.pop("pcrlb_per_sample_m")
     return {"scenario": config.name, "seed": int(seed), "rows": rows, "bounds": bounds, "tracks": tracks}
 
 

@@ -165,9 +165,11 @@ class GravityMap:
         ny, nx = self.shape
         fx = (p[..., 0] - self.x0) / self.dx
         fy = (p[..., 1] - self.y0) / self.dy
-        inside = (fx >= 0) & (fx <= nx - 1) & (fy >= 0) & (fy <= ny - 1)
-        fx = np.where(inside, fx, 0.0)
-        fy = np.where(inside, fy, 0.0)
+        # a point on the last node row/column may land a rounding error outside: allow 1e-9 cell
+        tol = 1e-9
+        inside = (fx >= -tol) & (fx <= nx - 1 + tol) & (fy >= -tol) & (fy <= ny - 1 + tol)
+        fx = np.where(inside, np.clip(fx, 0.0, nx - 1), 0.0)
+        fy = np.where(inside, np.clip(fy, 0.0, ny - 1), 0.0)
         j = np.minimum(fx.astype(np.intp), nx - 2)
         i = np.minimum(fy.astype(np.intp), ny - 2)
         return i, j, fx - j, fy - i, inside

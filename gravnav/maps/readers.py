@@ -184,9 +184,9 @@ class GeographicGrid:
     coverage: tuple | None = field(default=None)
 
     def __post_init__(self):
-        lon = np.asarray(self.lon, dtype=float)
-        lat = np.asarray(self.lat, dtype=float)
-        v = np.asarray(self.values, dtype=float)
+        lon = np.array(self.lon, dtype=float)  # own copies: they are made read-only below
+        lat = np.array(self.lat, dtype=float)
+        v = np.array(self.values, dtype=float)
         where = f" in {self.source}" if self.source else ""
         if lon.ndim != 1 or lat.ndim != 1 or v.shape != (lat.size, lon.size):
             raise ValueError(

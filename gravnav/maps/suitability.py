@@ -20,10 +20,14 @@ half-width ``h = (w - 1) / 2``) centred on node ``p``:
   directions evenly spaced on the full circle (``uniqueness_directions``, default
   16, every 22.5 deg) times ``n`` lengths geometrically spaced from ``h`` to ``2 w``
   (``uniqueness_lengths``, default 3: 4, 8.5, 18 cells for ``w = 9``), rounded to
-  whole cells inside the bounds. The window moments come from box filters
-  (``uniform_filter``) of ``m``, ``m^2`` and the products ``m(x) m(x + j)``; a
-  shift ``-j`` reuses the box sums of ``+j`` evaluated at ``p - j``, so only half
-  of the shifts are filtered. Conventions: a flat pattern at ``p`` (window
+  whole cells inside the bounds. Over the valid pairs,
+  ``rho_j = (E[ab] - E[a] E[b]) / sqrt(var(a) var(b))`` with ``a = m(x)``,
+  ``b = m(x + j)``; the window moments come from box filters (``uniform_filter``)
+  of ``m``, ``m^2`` and the products ``m(x) m(x + j)``. A shift ``-j`` reuses the
+  box sums of ``+j`` evaluated at ``p - j`` (only half of the shifts are
+  filtered), and on a gap-free grid the pair moments of ``a`` and ``b`` are the
+  plain window moments at ``p`` and ``p + j`` except in a frame along the border,
+  which alone is re-filtered. Conventions: a flat pattern at ``p`` (window
   variance below 1e-12 of the map's mean square) correlates fully (``rho = 1``:
   it is ambiguous); a flat shifted pattern against a non-flat one gives
   ``rho = 0``; a shift counts only where at least ``min_pair_fraction`` of the
@@ -198,8 +202,66 @@ def _box(a: np.ndarray, w: int) -> np.ndarray:
     return ndimage.uniform_filter(a, size=w, mode="constant", cval=0.0)
 
 
+def _tail(k: int) -> slice:
+    """The last ``k`` entries (none for ``k = 0``)."""
+    return slice(-k, None) if k else slice(0, 0)
+
+
+def _pair_box_sums(v0, validf, all_valid, box1, box2, di, dj, w):
+    """Window means over the valid pairs ``(x, x + j)``, ``x in Omega(p)`` (each divided by ``w^2``).
+
+    Returns ``n`` (fraction of valid pairs), ``sa = E[a 1]``, ``saa = E[a^2 1]``,
+    ``sb = E[b 1]``, ``sbb = E[b^2 1]``, ``sab = E[a b]``, with ``a = m(x)``,
+    ``b = m(x + j)`` and ``1`` the pair indicator. ``box1, box2`` are the plain box
+    means of ``v0`` and ``v0^2``. For a grid without gaps the sums equal the plain
+    window sums (at ``p`` and ``p + j``) wherever both windows lie inside the grid;
+    only the frame along the border is filtered again (on strips), which saves
+    four of the six full-grid box filters per shift.
+    """
+    vb = _shift(v0, di, dj, 0.0)  # m(x + j), 0 where invalid
+    sab = _box(v0 * vb, w)
+    if not all_valid:
+        mb = _shift(validf, di, dj, 0.0)  # validity of x + j
+        q = validf * mb
+        b1 = vb * validf
+        a1 = v0 * mb
+        return _box(q, w), _box(a1, w), _box(a1 * v0, w), _box(b1, w), _box(b1 * vb, w), sab
+    ny, nx = v0.shape
+    h = (w - 1) // 2
+    n = np.ones_like(v0)
+    sa, saa = box1.copy(), box2.copy()
+    sb, sbb = _shift(box1, di, dj, 0.0), _shift(box2, di, dj, 0.0)
+    mb = _shift(np.ones_like(v0), di, dj, 0.0)
+    top, bottom = min(ny, h + max(0, -di)), min(ny, h + max(0, di))
+    left, right = min(nx, h + max(0, -dj)), min(nx, h + max(0, dj))
+    # (input rows, input cols, output rows within the input, output cols within the input)
+    strips = [
+        (slice(0, min(ny, top + h)), slice(0, nx), slice(0, top), slice(None)),
+        (slice(max(0, ny - bottom - h), ny), slice(0, nx), _tail(bottom), slice(None)),
+        (slice(0, ny), slice(0, min(nx, left + h)), slice(None), slice(0, left)),
+        (slice(0, ny), slice(max(0, nx - right - h), nx), slice(None), _tail(right)),
+    ]
+    for rows, cols, ro, co in strips:
+        a0, m1, b0 = v0[rows, cols], mb[rows, cols], vb[rows, cols]
+        a1 = a0 * m1
+        i0, j0 = rows.start, cols.start
+        orow = np.arange(a0.shape[0])[ro] + i0
+        ocol = np.arange(a0.shape[1])[co] + j0
+        if orow.size == 0 or ocol.size == 0:
+            continue
+        dst = (slice(orow[0], orow[-1] + 1), slice(ocol[0], ocol[-1] + 1))
+        n[dst] = _box(m1, w)[ro, co]
+        sa[dst] = _box(a1, w)[ro, co]
+        saa[dst] = _box(a1 * a0, w)[ro, co]
+        sb[dst] = _box(b0, w)[ro, co]
+        sbb[dst] = _box(b0 * b0, w)[ro, co]
+    return n, sa, saa, sb, sbb, sab
+
+
 # ------------------------------------------------------------------------ components
-def suitability_components(values: np.ndarray, dx: float, dy: float, config: SuitabilityConfig) -> dict[str, np.ndarray]:
+def suitability_components(
+    values: np.ndarray, dx: float, dy: float, config: SuitabilityConfig
+) -> dict[str, np.ndarray]:
     """Raw suitability components G1..G4 (module docstring).
 
     Parameters
@@ -243,8 +305,9 @@ def suitability_components(values: np.ndarray, dx: float, dy: float, config: Sui
     with np.errstate(invalid="ignore", divide="ignore"):
         frac = _box(validf, w)
         count = np.rint(frac * w2)
-        mean = _box(v0, w) / frac
-        var = _box(v0 * v0, w) / frac - mean * mean
+        box1, box2 = _box(v0, w), _box(v0 * v0, w)
+        mean = box1 / frac
+        var = box2 / frac - mean * mean
     out["G2"] = np.sqrt(np.clip(var, 0.0, None))
 
     # G3 -------------------------------------------------------------------
@@ -271,19 +334,7 @@ def suitability_components(values: np.ndarray, dx: float, dy: float, config: Sui
     with np.errstate(invalid="ignore", divide="ignore"):
         for di, dj in uniqueness_shifts(config):
             di, dj = int(di), int(dj)
-            mb = _shift(validf, di, dj, 0.0)  # validity of x + j
-            vb = _shift(v0, di, dj, 0.0)  # m(x + j), 0 where invalid
-            q = mb if all_valid else validf * mb  # valid pairs
-            b1 = vb if all_valid else vb * validf
-            n = _box(q, w)
-            a1 = v0 * mb
-            sa = _box(a1, w)
-            a1 *= v0
-            saa = _box(a1, w)
-            sb = _box(b1, w)
-            sbb = _box(b1 * vb, w)
-            vb *= v0
-            sab = _box(vb, w)
+            n, sa, saa, sb, sbb, sab = _pair_box_sums(v0, validf, all_valid, box1, box2, di, dj, w)
             # pair moments: means, variances, covariance (in place)
             inv = 1.0 / n
             sa *= inv

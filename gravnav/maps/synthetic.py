@@ -217,7 +217,9 @@ def strong_field(
     lo_a, hi_a = seamount_amplitude_mgal
     lo_w, hi_w = seamount_width_m
     if not 0 < lo_w <= hi_w:
-        raise ValueError(f"seamount_width_m must be an increasing pair of positive widths [m], got {seamount_width_m!r}")
+        raise ValueError(
+            f"seamount_width_m must be an increasing pair of positive widths [m], got {seamount_width_m!r}"
+        )
     if not lo_a <= hi_a:
         raise ValueError(f"seamount_amplitude_mgal must be an increasing pair [mGal], got {seamount_amplitude_mgal!r}")
     if not seamount_density_per_1000km2 >= 0:

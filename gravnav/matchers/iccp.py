@@ -29,17 +29,21 @@ position carries over (the next window is again the INS shape, unrotated).
 
 Guard: the transform is rejected (the fix stays the prediction, diagnostics
 ``rejected = True``) when it moves any window point further than the search radius
-``R = clip(kappa sqrt(lambda_max(P_INS)), R_min, R_max)``.
+``R = clip(kappa sqrt(lambda_max(P_INS)), R_min, R_max)``, or (decision, as in
+TERCOM) when the new total correction ``|p_hat_k - p_INS,k|`` would exceed R.
 
-Covariance (decision): the Gauss-Newton information of a translation from the
-contour gradients, fused with P_INS as the prior,
+Covariance (decision): the Gauss-Newton covariance of the rigid fit propagated to
+the last point (:func:`endpoint_covariance`: rotation about the centroid with a
+10 deg prior, translation with P_INS as the prior, per-point information
+``grad m_j grad m_j^T / s^2``), plus the window lag of a rigid fit under the
+random-walk INS model (:func:`~gravnav.matchers.tercom.window_lag_factor` x Q_step),
 
-    P = (P_INS^-1 + sum_j grad m_j grad m_j^T / s^2)^-1,
     s^2 = max(sigma^2, mean_j (z_j - m(y_j))^2)   (mean-removed when bias = "mean"),
 
-with sigma = ``measurement_sigma_mgal``. It ignores the along-track correlation of
-the map error and the rotation, so it is optimistic on featured maps; on flat maps
-it stays near P_INS.
+with sigma = ``measurement_sigma_mgal``. It treats the L samples as independent
+(the map error is correlated along track) and the INS error inside the window as a
+random walk, so it is optimistic on featured maps when the drift is smooth; on flat
+maps it stays near P_INS.
 """
 
 from __future__ import annotations
@@ -51,7 +55,7 @@ import numpy as np
 
 from gravnav.matchers.base import Fix, Matcher, MatcherConfig
 from gravnav.matchers.registry import register
-from gravnav.matchers.tercom import TrackWindow, _check_common, finest_map, search_radius
+from gravnav.matchers.tercom import TrackWindow, _check_common, finest_map, search_radius, window_lag_factor
 from gravnav.sampling import MatchingSample
 
 
@@ -134,6 +138,59 @@ def contour_projection(gmap, p, levels, *, iterations: int, max_step_m: float, m
     return q, np.where(ok[:, None], g, 0.0), ok
 
 
+#: Prior standard deviation of the window rotation in the covariance [rad] (10 deg).
+ROTATION_PRIOR_SIGMA_RAD = math.radians(10.0)
+
+
+def endpoint_covariance(Y, grad, s2: float, P_prior, *, rotation: bool) -> np.ndarray:
+    """Gauss-Newton covariance of the last window point after a rigid fit [m^2].
+
+    With the rotation angle theta about the centroid c and the translation t as
+    parameters, each point contributes ``J_j = [g_j . perp(y_j - c), g_j^T]``
+    (``perp(v) = [-v_n, v_e]``); ``C = (diag(1/sigma_theta^2, P_prior^-1) + sum_j
+    J_j^T J_j / s2)^-1`` and the last point's covariance is ``A C A^T`` with
+    ``A = [perp(y_L - c), I]``. Without rotation only the translation block is used.
+
+    Parameters
+    ----------
+    Y : ndarray, shape (n, 2)
+        Fitted window points [m].
+    grad : ndarray, shape (n, 2)
+        Map gradients there [mGal/m] (zero rows = no information).
+    s2 : float
+        Measurement variance [mGal^2].
+    P_prior : ndarray, shape (2, 2)
+        Prior translation covariance [m^2] (P_INS).
+    rotation : bool
+        Whether the rotation was estimated.
+    """
+    P_prior = np.asarray(P_prior, dtype=float)
+    try:
+        prior_t = np.linalg.inv(P_prior)
+    except np.linalg.LinAlgError:
+        prior_t = np.zeros((2, 2))
+    if not rotation:
+        info = grad.T @ grad / s2 + prior_t
+        try:
+            return np.linalg.inv(info)
+        except np.linalg.LinAlgError:
+            return P_prior.copy()
+    c = Y.mean(axis=0)
+    d = Y - c
+    perp = np.stack([-d[:, 1], d[:, 0]], axis=-1)
+    J = np.concatenate([(grad * perp).sum(axis=1, keepdims=True), grad], axis=1)  # (n, 3)
+    info = J.T @ J / s2
+    info[0, 0] += 1.0 / ROTATION_PRIOR_SIGMA_RAD**2
+    info[1:, 1:] += prior_t
+    try:
+        C = np.linalg.inv(info)
+    except np.linalg.LinAlgError:
+        return P_prior.copy()
+    dl = d[-1]
+    A = np.array([[-dl[1], 1.0, 0.0], [dl[0], 0.0, 1.0]])
+    return A @ C @ A.T
+
+
 @dataclass(frozen=True, kw_only=True)
 class IccpConfig(MatcherConfig):
     """ICCP settings (ALGORITHM.md §6).
@@ -160,6 +217,9 @@ class IccpConfig(MatcherConfig):
         Minimum number of usable points for a transform [-].
     weighting : {"uniform", "gradient"}
         Procrustes weights: 1 or |grad m|^2.
+    rotation : bool
+        Estimate the rotation (classic ICCP); False = translation only (R = I,
+        t = the weighted mean of q_j - w_j).
     measurement_sigma_mgal : float
         sqrt(sigma_g^2 + sigma_map^2) for the covariance [mGal].
     """
@@ -177,6 +237,7 @@ class IccpConfig(MatcherConfig):
     min_gradient_mgal_per_km: float = 0.05
     min_points: int = 5
     weighting: str = "uniform"
+    rotation: bool = True
     measurement_sigma_mgal: float = math.sqrt(0.5**2 + 1.0**2)
 
     def __post_init__(self):
@@ -193,6 +254,8 @@ class IccpConfig(MatcherConfig):
             raise ValueError(f"min_gradient_mgal_per_km must be >= 0, got {self.min_gradient_mgal_per_km!r}")
         if not (isinstance(self.min_points, int) and 3 <= self.min_points <= self.window):
             raise ValueError(f"min_points must be an integer in [3, window], got {self.min_points!r}")
+        if not isinstance(self.rotation, bool):
+            raise ValueError(f"rotation must be a bool, got {self.rotation!r}")
         if self.weighting not in ("uniform", "gradient"):
             raise ValueError(f"weighting must be 'uniform' or 'gradient', got {self.weighting!r}")
 
@@ -266,7 +329,11 @@ class Iccp(Matcher):
                 diag.update(iterations=it, n_points=int(ok.sum()))
                 return self._fix(sample, matched=True, diag=diag)
             a = (G[ok] ** 2).sum(axis=1) if cfg.weighting == "gradient" else None
-            Rot, t = rigid_procrustes(W[ok], Q[ok], a)
+            if cfg.rotation:
+                Rot, t = rigid_procrustes(W[ok], Q[ok], a)
+            else:
+                aa = np.ones(int(ok.sum())) if a is None else a
+                t = (aa[:, None] * (Q[ok] - W[ok])).sum(axis=0) / aa.sum()
             Y_new = W @ Rot.T + t
             move = float(np.max(np.hypot(*(Y_new - Y).T)))
             Y = Y_new
@@ -287,21 +354,20 @@ class Iccp(Matcher):
             rotation_deg=float(np.degrees(np.arctan2(Rot[1, 0], Rot[0, 0]))),
             residual_rms_mgal=float(np.sqrt(np.mean(res[fin] ** 2))) if fin.any() else float("nan"),
         )
-        if not (np.isfinite(disp) and disp <= R_s):
+        c_new = self._p + (Y[-1] - W[-1]) - np.asarray(sample.p_ins, dtype=float)
+        if not (np.isfinite(disp) and disp <= R_s and np.hypot(*c_new) <= R_s):
             diag["rejected"] = True
             return self._fix(sample, matched=True, diag=diag)
         shift = Y[-1] - W[-1]
         self._p = self._p + shift
         self._has_match = True
         diag.update(updated=True, shift_e_m=float(shift[0]), shift_n_m=float(shift[1]))
-        # covariance: translation information of the contour gradients, P_INS as prior
         gv = np.where((fin & np.all(np.isfinite(g_y), axis=1))[:, None], g_y, 0.0)
         s2 = max(cfg.measurement_sigma_mgal**2, float(np.mean(res[fin] ** 2)) if fin.any() else 0.0)
-        info = gv.T @ gv / s2
-        try:
-            P = np.linalg.inv(np.linalg.inv(P_ins) + info)
-            if np.all(np.isfinite(P)):
-                self._P = 0.5 * (P + P.T)
-        except np.linalg.LinAlgError:
+        P = endpoint_covariance(Y, gv, s2, P_ins, rotation=cfg.rotation)
+        P = P + window_lag_factor(self._window.count) * np.asarray(sample.Q_step, dtype=float)
+        if np.all(np.isfinite(P)):
+            self._P = 0.5 * (P + P.T)
+        else:
             self._P = np.array(P_ins)
         return self._fix(sample, matched=True, diag=diag)

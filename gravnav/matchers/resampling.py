@@ -128,7 +128,8 @@ def residual(weights, rng: np.random.Generator, n: int | None = None) -> np.ndar
     rest = n - det.size
     if rest <= 0:
         return det[:n]
-    extra = multinomial(nw - copies, rng, rest)
+    res = nw - copies
+    extra = multinomial(res if res.sum() > 0 else w, rng, rest)
     return np.sort(np.concatenate([det, extra]), kind="stable")
 
 

@@ -42,7 +42,8 @@ With ``bank_size = n > 1``, n x n EKFs start on a square grid of initial offsets
 spanning +-``bank_span_m`` (default kappa sqrt(lambda_max(P_INS)), at least one
 cell) around the INS position, each with position covariance (spacing/2)^2 I.
 They run in parallel (vectorized over the bank); the fix is the member with the
-largest exponentially forgotten innovation log-likelihood
+largest score, started at the log prior of its offset ``-o^T P_INS^-1 o / 2`` and
+accumulating the exponentially forgotten innovation log-likelihood
 ``l <- (1 - 1/bank_memory) l - (nu^2/S + log 2 pi S)/2`` (members off the map get
 the worst valid member's term).
 
@@ -206,14 +207,17 @@ class Sitan(Matcher):
         self._n = 3 if config.bias == "state" else 2
 
     # ---------------------------------------------------------------- helpers
-    def _initial(self, p_ins, P_ins):
-        """Bank states (B, n) and covariances (B, n, n) around ``p_ins``."""
+    def _initial(self, p_ins, P_ins, *, bank: bool = True):
+        """States (B, n), covariances (B, n, n) and log priors (B,) of the bank around ``p_ins``.
+
+        ``bank=False`` gives the single member at ``p_ins`` with covariance P_INS.
+        """
         cfg = self.config
         P0 = np.array(P_ins, dtype=float)
         if not np.all(np.isfinite(P0)):
             P0 = np.zeros((2, 2))
         P0 = 0.5 * (P0 + P0.T) + np.eye(2)  # floor 1 m^2
-        nb = cfg.bank_size
+        nb = cfg.bank_size if bank else 1
         if nb == 1:
             offs = np.zeros((1, 2))
             Pp = P0[None]
@@ -227,18 +231,19 @@ class Sitan(Matcher):
             sig = (ax[1] - ax[0]) / 2.0
             Pp = np.broadcast_to(sig * sig * np.eye(2), (len(offs), 2, 2))
         B = len(offs)
+        # prior log-probability of each member's start offset under N(0, P0)
+        ll0 = -0.5 * np.einsum("bi,ij,bj->b", offs, np.linalg.inv(P0), offs)
         x = np.zeros((B, self._n))
         x[:, :2] = np.asarray(p_ins, dtype=float) + offs
         P = np.zeros((B, self._n, self._n))
         P[:, :2, :2] = Pp
         if self._n == 3:
             P[:, 2, 2] = cfg.bias_sigma0_mgal**2
-        return x, P
+        return x, P, ll0
 
     def reset(self, sample: MatchingSample) -> Fix:
-        self._x, self._P = self._initial(sample.p_ins, sample.P_ins)
+        self._x, self._P, self._ll = self._initial(sample.p_ins, sample.P_ins)
         B = len(self._x)
-        self._ll = np.zeros(B)
         self._rejections = np.zeros(B, dtype=int)
         self._resid = np.full((B, self.config.window), np.nan)
         return self._update(sample)
@@ -318,7 +323,7 @@ class Sitan(Matcher):
         # non-finite members restart at the INS position
         bad = ~(np.all(np.isfinite(self._x), axis=1) & np.all(np.isfinite(self._P), axis=(1, 2)))
         if bad.any():
-            x0, P0 = self._initial(sample.p_ins, P_ins)
+            x0, P0, _ = self._initial(sample.p_ins, P_ins, bank=False)
             self._x[bad] = x0[0]
             self._P[bad] = P0[0]
             self._ll[bad] = self._ll[~bad].min() if (~bad).any() else 0.0

@@ -17,7 +17,11 @@ Search
 Search radius ``R = clip(kappa sqrt(lambda_max(P_INS,k)), R_min, R_max)`` (kappa = 3)
 or a fixed ``search_radius_m``. Coarse offsets: a square lattice of spacing
 ``h = min(grid_step, R/2)`` (``grid_step`` defaults to one map cell) clipped to
-the disc ``|o| <= R``. Refinement: ``refine_levels`` times a local
+the disc ``|o| <= R`` around the current estimate and (decision) to the INS disc
+``|p_pred,k + o - p_INS,k| <= R``: R bounds the INS error, so the total correction
+may not leave it (without this the carried corrections random-walk away on weak
+fields). When the two discs do not meet, the lattice is re-centred on the INS
+position. Refinement: ``refine_levels`` times a local
 ``(2n+1) x (2n+1)`` lattice of spacing ``h/4, h/16, ...`` around the best offset so far
 (n = ``refine_half_width``, default 2: a 5 x 5 grid spanning +-h/2).
 
@@ -40,10 +44,12 @@ A Boltzmann-weighted spread of the coarse offsets about the chosen one, with the
 Gaussian white-noise log-likelihood of each offset as energy:
 
     log w_i = -|V_i| msd_i / (2 sigma^2),      sigma = measurement_sigma_mgal,
-    P = sum_i w_i (o_i - o*)(o_i - o*)^T + (h^2 / 12) I,
+    P = sum_i w_i (o_i - o*)(o_i - o*)^T + (h^2 / 12) I + c_L Q_step,
 
 msd_i mean-removed when ``bias = "mean"`` or ``cost = "cor"``, whatever the
-ranking cost. The ``h^2/12`` term is the quantization of the coarse lattice. The
+ranking cost. The ``h^2/12`` term is the quantization of the coarse lattice;
+``c_L = sum_{i<L} (i/L)^2 ~ L/3`` (:func:`window_lag_factor`) the lag of a rigid
+fit behind the last point under a random-walk INS error of step covariance Q_step. The
 model treats the L samples as independent: with a map error correlated along the
 track and a non-rigid INS drift inside the window the real error is larger, so on
 featured maps this covariance is optimistic; on flat maps the cost surface is flat
@@ -150,6 +156,17 @@ def window_costs(m_values: np.ndarray, z: np.ndarray, *, mean_removal: bool):
         a[empty] = np.nan
     rho[empty] = np.nan
     return {"n_valid": nv, "msd": msd, "mad": mad, "msd_centered": msd_c, "rho": rho}
+
+
+def window_lag_factor(n: int) -> float:
+    """``sum_{i=0}^{n-1} (i/n)^2`` [-] (about n/3).
+
+    Under a random-walk INS error with one-interval covariance Q, the last point of a
+    window of n samples differs from the window-mean error (what a rigid fit
+    recovers) by a zero-mean error of covariance ``window_lag_factor(n) Q``.
+    """
+    i = np.arange(int(n), dtype=float)
+    return float(np.sum((i / max(int(n), 1)) ** 2))
 
 
 def best_index(cost: np.ndarray, offsets: np.ndarray) -> int:
@@ -384,6 +401,14 @@ class Tercom(Matcher):
         W = self._window.positions(self._p)
         h = min(cfg.grid_step_m or self._map.cell_size, 0.5 * R)
         coarse = lattice_offsets(h, R)
+        # keep the total correction inside the INS disc |p_pred + o - p_ins| <= R
+        c = self._p - np.asarray(sample.p_ins, dtype=float)
+        inside = np.hypot(*(coarse + c).T) <= R + 1e-9 * h
+        if not inside.any():  # the carried correction left the disc: search around the INS position
+            coarse = coarse - c
+            coarse = coarse[np.hypot(*(coarse + c).T) <= R + 1e-9 * h]
+        else:
+            coarse = coarse[inside]
         cost_c, ok_c, stats_c = self._evaluate(W, z, coarse, n_needed)
         n_eval = len(coarse)
         diag["n_valid_offsets"] = int(ok_c.sum())
@@ -411,6 +436,7 @@ class Tercom(Matcher):
             w /= w.sum()
             dv = coarse - best
             P = np.einsum("i,ij,ik->jk", w, dv, dv) + (h * h / 12.0) * np.eye(2)
+            P = P + window_lag_factor(self._window.count) * np.asarray(sample.Q_step, dtype=float)
             self._P = 0.5 * (P + P.T)
             cov_out = self._P
         else:

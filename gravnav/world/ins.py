@@ -64,8 +64,10 @@ d(omega_en) + d(Omega_ie) - C b_g`` with the transport-rate error
 error from the latitude error ``dL = dp_N / R``. The Earth-rate cross-coupling
 ``-Omega_N phi_U`` carries the heading error, driven by the vertical gyro bias,
 into the east tilt and from there into the north position: at 30 deg latitude
-with all biases +1 sigma on a northbound track it adds ~0.3 km at 3 h and
-~1.3 km at 4 h to the pure-Schuler drift.
+with all biases +1 sigma on a northbound track the drift is 0.99 / 1.63 / 2.50 /
+3.69 km at 1 / 2 / 3 / 4 h, against 0.96 / 1.50 / 2.23 / 3.29 km with the Earth
+rate switched off (the reference values of ALGORITHM.md §2 are 1.0 / 1.7 / 2.55 /
+3.7 km).
 
 Neglected (documented, small for a 2-3 m/s vehicle): vertical channel (depth is
 aided), terms in the vehicle velocity ``v`` (``omega_en x phi``, ``(2 dOmega_ie +

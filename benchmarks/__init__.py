@@ -1,0 +1,1 @@
+"""Performance benchmarks (``python -m benchmarks.<name>``); not part of the test suite."""

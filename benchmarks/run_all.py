@@ -1,0 +1,19 @@
+"""`make bench-perf`: every speed benchmark, figures written to runs/perf/*.json."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def main() -> int:
+    out = Path("runs/perf")
+    out.mkdir(parents=True, exist_ok=True)
+    from benchmarks import bench_matchers, bench_suitability
+
+    bench_suitability.main(["--json", str(out / "suitability.json")])
+    bench_matchers.main(["--json", str(out / "matchers.json")])
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

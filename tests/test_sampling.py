@@ -1,0 +1,103 @@
+"""Tests for gravnav.sampling.MatchingSampler (ALGORITHM.md §1: decimation to matching samples)."""
+
+import numpy as np
+import pytest
+
+from gravnav.sampling import MatchingSampler, RawEpoch, matching_samples
+from gravnav.world.ins import InsCovariancePropagator, InsErrorModel, InsGrade
+
+
+def _stream(n=601, z=None, heading=0.3, speed=2.5, dt=1.0):
+    u = np.array([np.sin(heading), np.cos(heading)])
+    out = []
+    for i in range(n):
+        t = i * dt
+        zi = 2.0 * t if z is None else z[i]
+        out.append(
+            RawEpoch(
+                t=t, p_ins=np.array([5.0, -7.0]) + speed * t * u, v_ins=speed * u, P_ins=np.eye(2) * (100.0 + t), z=zi
+            )
+        )
+    return out
+
+
+@pytest.fixture
+def belief():
+    return InsErrorModel(InsGrade(), 30.0)
+
+
+def test_600_s_stream_gives_11_samples_with_exact_ramp_means(belief):
+    epochs = _stream()
+    samples = matching_samples(epochs, belief, match_interval_s=60.0)
+    assert [s.k for s in samples] == list(range(11))
+    assert [s.t for s in samples] == [60.0 * k for k in range(11)]
+    s0 = samples[0]
+    assert s0.z == 0.0 and np.array_equal(s0.delta_s, [0.0, 0.0]) and np.array_equal(s0.Q_step, np.zeros((2, 2)))
+    assert s0.dt == 60.0 and s0.speed == pytest.approx(2.5)
+    for prev, s in zip(samples[:-1], samples[1:]):
+        # mean of 2 t over t in (t_prev, t_prev + 60] = 2 (t_prev + 30.5)
+        assert s.z == pytest.approx(2.0 * (prev.t + 30.5), abs=1e-12)
+        assert s.dt == 60.0
+        assert s.speed == pytest.approx(2.5, rel=1e-12)
+        assert np.array_equal(s.P_ins, np.eye(2) * (100.0 + s.t))
+    total = np.sum([s.delta_s for s in samples], axis=0)
+    assert np.allclose(total, epochs[-1].p_ins - epochs[0].p_ins, atol=1e-9)
+
+
+def test_nan_readings_skipped_and_all_missing_gives_nan(belief):
+    z = np.arange(181, dtype=float)
+    z[61:121] = np.nan  # the whole second interval missing
+    z[[10, 20]] = np.nan
+    samples = matching_samples(_stream(181, z=z), belief)
+    assert len(samples) == 4
+    keep = [t for t in range(1, 61) if t not in (10, 20)]
+    assert samples[1].z == pytest.approx(np.mean(keep))
+    assert np.isnan(samples[2].z)
+    assert samples[3].z == pytest.approx(np.mean(np.arange(121, 181)))
+    z0 = np.full(61, np.nan)
+    assert np.isnan(matching_samples(_stream(61, z=z0), belief)[0].z)
+
+
+def test_q_step_is_the_belief_increment_covariance(belief):
+    heading = 1.1
+    samples = matching_samples(_stream(301, heading=heading), belief)
+    ref = InsCovariancePropagator(InsErrorModel(InsGrade(), 30.0))
+    qs = []
+    for k in range(300):
+        if k % 60 == 0:
+            ref.mark()
+        ref.advance(heading, 1.0)
+        if (k + 1) % 60 == 0:
+            qs.append(ref.increment_covariance())
+    for s, q in zip(samples[1:], qs):
+        assert np.allclose(s.Q_step, q, rtol=1e-12, atol=0)
+        assert np.all(np.linalg.eigvalsh(s.Q_step) > 0)
+    # a different belief gives a different Q_step
+    other = matching_samples(_stream(301, heading=heading), InsErrorModel(InsGrade(gyro_bias_deg_h=0.05), 30.0))
+    assert np.trace(other[-1].Q_step) > 1.5 * np.trace(samples[-1].Q_step)
+
+
+def test_streaming_equals_batch_and_gaps(belief):
+    epochs = _stream(400)
+    epochs = epochs[:100] + epochs[250:]  # a 150 s gap
+    sampler = MatchingSampler(belief, match_interval_s=60.0)
+    streamed = [s for s in (sampler.push(e) for e in epochs) if s is not None]
+    batch = matching_samples(epochs, belief, match_interval_s=60.0)
+    assert len(streamed) == len(batch)
+    for a, b in zip(streamed, batch):
+        assert a.k == b.k and a.t == b.t and a.z == b.z and a.dt == b.dt
+        assert np.array_equal(a.Q_step, b.Q_step) and np.array_equal(a.delta_s, b.delta_s)
+    ts = [s.t for s in batch]
+    assert ts[:3] == [0.0, 60.0, 250.0]
+    assert batch[2].dt == 190.0
+    assert ts[3] == 310.0
+
+
+def test_rejects_time_going_backwards_and_bad_interval(belief):
+    sampler = MatchingSampler(belief)
+    e = _stream(3)
+    sampler.push(e[1])
+    with pytest.raises(ValueError, match="increasing"):
+        sampler.push(e[0])
+    with pytest.raises(ValueError, match="match_interval_s"):
+        MatchingSampler(belief, match_interval_s=0.0)
