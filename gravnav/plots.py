@@ -18,7 +18,8 @@ def _plt():
 
 def _imshow(ax, m, cmap, label, **kw):
     x0, x1, y0, y1 = m.extent
-    im = ax.imshow(m.values, origin="lower", extent=(x0 / 1e3, x1 / 1e3, y0 / 1e3, y1 / 1e3), cmap=cmap, **kw)
+    im = ax.imshow(m.values, origin="lower", extent=(x0 / 1e3, x1 / 1e3, y0 / 1e3, y1 / 1e3), cmap=cmap,
+                   interpolation="bilinear", **kw)
     ax.set_xlabel("east [km]")
     ax.set_ylabel("north [km]")
     ax.figure.colorbar(im, ax=ax, label=label, shrink=0.8)

@@ -113,6 +113,7 @@ def make_world(
     drift_m_per_h: float = 300.0,
     schuler_amp_m: float = 150.0,
     p0_sigma_m: float = 30.0,
+    initial_error_m: float = 0.0,
     p_growth_m_per_h: float = 400.0,
     q_sigma_m: float = 15.0,
     sigma_g_mgal: float = 0.5,
@@ -125,7 +126,8 @@ def make_world(
     """A reproducible world on a synthetic field (``"strong"``, ``"flat"`` or ``"striped"``).
 
     ``ins="smooth"``: ``e(t) = d t + a (sin(w t), 1 - cos(w t))`` rotated by a random
-    angle, ``|d| = drift_m_per_h``, Schuler period 84.4 min; ``P_INS = (p0 +
+    angle, ``|d| = drift_m_per_h``, Schuler period 84.4 min, plus a constant initial error of
+    ``initial_error_m`` (same random direction as the drift... rotated with it); ``P_INS = (p0 +
     growth t)^2 I``. ``field_kwargs`` go to the field generator. ``ins="random_walk"``: ``e_0 ~ N(0, p0^2 I)``, ``e_k = e_{k-1} +
     N(0, q^2 I)``, ``P_INS,k = (p0^2 + k q^2) I`` (consistent with the matchers' model).
     """
@@ -142,6 +144,7 @@ def make_world(
     if ins == "smooth":
         w = 2 * np.pi / (84.4 * 60.0)
         e = np.stack([drift_m_per_h * t / 3600.0 + schuler_amp_m * np.sin(w * t), schuler_amp_m * (1 - np.cos(w * t))], axis=-1)
+        e = e + np.array([initial_error_m, 0.0])
         th = rng.uniform(0, 2 * np.pi)
         rot = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
         e = e @ rot.T
@@ -249,3 +252,30 @@ def on_field(world: World, ref: GravityMap, *, seed: int = 0, sigma_g_mgal: floa
     ]
     return World(maps=multiscale(ref, suitability_value=suitability_value), reference=ref, truth=truth,
                  p_true=world.p_true, p_ins=world.p_ins, samples=samples)
+
+
+def nees_matched(fixes, p_true) -> np.ndarray:
+    """NEES ``e^T P^-1 e`` [-] of every matched fix that reports a covariance."""
+    out = []
+    for f, pt in zip(fixes, p_true):
+        if f.matched and f.covariance is not None:
+            e = np.asarray(f.position) - pt
+            out.append(float(e @ np.linalg.solve(f.covariance, e)))
+    return np.array(out)
+
+
+def samples_from_tracks(p_true, p_ins, z, *, P_ins, Q_step, dt: float = 60.0) -> list:
+    """Matching samples for given true / INS tracks (K, 2) [m] and measurements z (K,) [mGal].
+
+    ``P_ins`` is one (2, 2) matrix for every sample or an array (K, 2, 2); ``Q_step`` (2, 2).
+    """
+    p_ins = np.asarray(p_ins, dtype=float)
+    K = len(p_ins)
+    P = np.broadcast_to(np.asarray(P_ins, dtype=float), (K, 2, 2))
+    out = []
+    for k in range(K):
+        ds = p_ins[k] - p_ins[k - 1] if k > 0 else np.zeros(2)
+        out.append(MatchingSample(k=k, t=k * dt, p_ins=p_ins[k].copy(), delta_s=ds, P_ins=P[k].copy(),
+                                  Q_step=np.asarray(Q_step, dtype=float).copy(), z=float(z[k]),
+                                  speed=float(np.hypot(*ds) / dt), dt=dt))
+    return out

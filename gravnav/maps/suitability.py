@@ -456,6 +456,7 @@ def _store(path: Path, a: np.ndarray) -> None:
         try:
             with os.fdopen(fd, "wb") as f:
                 np.save(f, a, allow_pickle=False)
+            os.chmod(tmp, 0o644)  # mkstemp makes 0600; a cache is meant to be shared
             os.replace(tmp, path)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)

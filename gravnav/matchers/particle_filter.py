@@ -548,9 +548,13 @@ class ParticleFilter(Matcher):
                 pos = pos + sr[:, None] * self.rng.standard_normal((N, 2))
             else:
                 pos = pos + self._sigma_r0 * self.rng.standard_normal((N, 2))
-            self._pos = pos
-            self._hist[:, slot] = pos
-            self._store_slot(slot, self._interp(pos))
+            import os
+            if os.environ.get("RIGID"):
+                self._relocate(np.ones(N, bool), pos); self._pos = pos; self._recompute_window(np.ones(N, bool))
+            else:
+                self._pos = pos
+                self._hist[:, slot] = pos
+                self._store_slot(slot, self._interp(pos))
             self._log_w = np.full(N, -math.log(N))
             w = np.full(N, 1.0 / N)
 

@@ -1,0 +1,85 @@
+"""The seeded world of a scenario: deterministic, honest (truth != map), consistent streams."""
+
+import numpy as np
+import pytest
+
+from gravnav.configio import ConfigError
+from gravnav.scenario.config import load_scenario
+from gravnav.scenario.world import build_world, matcher_rng
+
+SHORT = {"trajectory": {"duration_h": 1.5}}
+
+
+@pytest.fixture(scope="module")
+def paper_short():
+    return load_scenario("paper-sim", SHORT)
+
+
+def test_same_seed_same_world_other_seed_other_world(paper_short):
+    a, b, c = build_world(paper_short, 3), build_world(paper_short, 3), build_world(paper_short, 4)
+    np.testing.assert_array_equal(a.z, b.z)
+    np.testing.assert_array_equal(a.ins.p_ins, b.ins.p_ins)
+    np.testing.assert_array_equal(a.truth.values, b.truth.values)
+    assert not np.array_equal(a.z, c.z)
+    assert not np.array_equal(a.ins.p_ins, c.ins.p_ins)
+    assert not np.array_equal(a.truth.values, c.truth.values)
+    # the geography does not depend on the run seed
+    assert a.reference is c.reference
+
+
+def test_truth_field_differs_from_the_matchers_map(paper_short):
+    w = build_world(paper_short, 0)
+    diff = w.truth.values - w.reference.values
+    assert np.nanstd(diff) == pytest.approx(paper_short.world.map_error_sigma_mgal, rel=0.05)
+    # measurements come from the truth, with the gravimeter noise on top
+    resid = w.z - w.truth.interp(w.trajectory.p)
+    assert np.std(resid) == pytest.approx(paper_short.gravimeter.noise_mgal, rel=0.05)
+    assert abs(np.mean(resid)) < 0.05
+    # along the track the truth departs from the reference map by the correlated error
+    along = w.truth.interp(w.trajectory.p) - w.reference.interp(w.trajectory.p)
+    assert np.std(along) > 0.2 and np.max(np.abs(along)) > 0.5
+
+
+def test_stream_shapes_and_matching_samples(paper_short):
+    w = build_world(paper_short, 0)
+    n_raw = len(w.trajectory.t)
+    assert n_raw == pytest.approx(1.5 * 3600 + 1, abs=1)
+    epochs = list(w.raw_epochs())
+    assert len(epochs) == n_raw
+    samples = w.matching_samples()
+    assert len(samples) == int(1.5 * 60) + 1
+    assert [s.k for s in samples] == list(range(len(samples)))
+    np.testing.assert_allclose(np.diff([s.t for s in samples]), 60.0)
+    # delta_s sums to the INS displacement
+    total = np.sum([s.delta_s for s in samples], axis=0)
+    np.testing.assert_allclose(total, samples[-1].p_ins - samples[0].p_ins, atol=1e-6)
+    # the INS drifts: P_INS grows, Q_k is a per-minute quantity far below P_INS
+    assert np.trace(samples[-1].P_ins) > 10 * np.trace(samples[1].P_ins)
+    assert np.sqrt(np.trace(samples[-1].Q_step)) < 0.2 * np.sqrt(np.trace(samples[-1].P_ins))
+    p_true = w.truth_at([s.t for s in samples])
+    np.testing.assert_array_equal(p_true[0], w.trajectory.p[0])
+
+
+def test_belief_model_is_a_separate_object(paper_short):
+    w = build_world(paper_short, 0)
+    assert w.belief_model() is not w.belief_model()
+
+
+def test_matcher_rng_is_stable_and_distinct():
+    a = matcher_rng(5, "pf").random(3)
+    np.testing.assert_array_equal(a, matcher_rng(5, "pf").random(3))
+    assert not np.array_equal(a, matcher_rng(5, "pc-mapf-gm").random(3))
+    assert not np.array_equal(a, matcher_rng(6, "pf").random(3))
+
+
+def test_synthetic_scenarios_build():
+    for name in ("strong", "flat", "striped"):
+        w = build_world(load_scenario(name, {"trajectory": {"duration_h": 0.5}}), 0)
+        assert np.isfinite(w.z).all()
+        assert w.reference.frame is None
+
+
+def test_track_off_the_map_is_a_named_error():
+    cfg = load_scenario("strong", {"trajectory": {"start": [1.0e6, 0.0]}})
+    with pytest.raises(ConfigError, match="trajectory"):
+        build_world(cfg, 0)
