@@ -116,7 +116,8 @@ def test_config_validation_names_the_field():
     for bad, field in [({"cost": "xcorr"}, "cost"), ({"bias": "state"}, "bias"), ({"window": 1}, "window"),
                        ({"min_valid_fraction": 0.0}, "min_valid_fraction"), ({"kappa": -1.0}, "kappa"),
                        ({"search_radius_m": 0.0}, "search_radius_m"), ({"refine_levels": -1}, "refine_levels"),
-                       ({"covariance": "laplace"}, "covariance"), ({"min_samples": 100}, "min_samples")]:
+                       ({"covariance": "laplace"}, "covariance"), ({"min_samples": 100}, "min_samples"),
+                       ({"independent_samples": 0.0}, "independent_samples")]:
         with pytest.raises(ValueError, match=field):
             TercomConfig(**bad)
     assert TercomConfig().window == 60 and TercomConfig().cost == "msd" and TercomConfig().kappa == 3.0
@@ -180,7 +181,7 @@ def test_search_restricted_to_the_radius():
     f = run(maps, samples, search_radius_m=300.0)[59]
     off = np.array([f.diagnostics["offset_e_m"], f.diagnostics["offset_n_m"]])
     assert f.diagnostics["search_radius_m"] == 300.0
-    assert np.hypot(*off) <= 300.0 + 1e-6 + CELL / 2  # coarse disc + the refinement
+    assert np.hypot(*off) <= 300.0 + 1e-6  # coarse and refinement offsets stay in the disc
 
 
 # ------------------------------------------------------------------ simulated worlds
@@ -211,7 +212,7 @@ def test_not_overconfident_on_a_flat_field():
     # the cost surface is flat: the reported spread is of the order of the error, not a cell
     assert np.median(sd[matched]) > 0.3 * np.median(e[matched])
     assert np.median(sd[matched]) > 500.0
-    assert np.median(nees_matched(fixes, w.p_true)) < 20.0
+    assert np.median(nees_matched(fixes, w.p_true)) < 10.0
 
 
 def test_nan_and_off_map_do_not_raise():
@@ -222,12 +223,16 @@ def test_nan_and_off_map_do_not_raise():
         d = dict(s.__dict__)
         if k % 7 == 0:
             d["z"] = float("nan")
+        if k == 63:  # corrupt INS quantities
+            d["delta_s"] = np.array([np.nan, 1.0])
+            d["Q_step"] = np.full((2, 2), np.nan)
+            d["P_ins"] = np.full((2, 2), np.inf)
         if k >= 65:  # the INS jumps far off the map
             d["p_ins"] = s.p_ins + 1e6
             d["delta_s"] = s.delta_s + (1e6 if k == 65 else 0.0)
         bad.append(S(**d))
     fixes = run(maps, bad)
-    assert all(np.all(np.isfinite(f.position)) for f in fixes)
+    assert all(np.all(np.isfinite(f.position)) and np.all(np.isfinite(f.covariance)) for f in fixes)
     assert fixes[62].diagnostics["on_map"] and fixes[62].diagnostics["updated"]
     assert not fixes[-1].diagnostics["on_map"] and not fixes[-1].diagnostics["updated"]
     assert not fixes[-1].diagnostics["diverged"]

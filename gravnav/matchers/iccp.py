@@ -14,10 +14,14 @@ Iteration (at most ``max_iterations`` = 20)
        q <- q - (m(q) - c_j) grad m(q) / |grad m(q)|^2,
 
    ``newton_iterations`` times, each step clipped to ``max_projection_cells`` map
-   cells. ``c_j = z_j`` (``bias = "none"``) or ``c_j = z_j - mean_j(z_j - m(y_j))``
-   (``bias = "mean"``: the datum offset is removed at every iteration). Points
-   with a NaN z, off the map, or with ``|grad m| < min_gradient_mgal_per_km`` are
-   left out.
+   cells. ``c_j = z_j`` (``bias = "none"``) or ``c_j = z_j - b`` (``bias = "mean"``)
+   with the datum offset b re-estimated at every iteration jointly with the
+   translation (:func:`datum_estimate`; the plain mean residual would absorb the
+   part of the misfit a shift explains, and the iteration stalls). Points
+   with a NaN z, off the map, or with ``|grad m| < max(min_gradient_mgal_per_km,
+   sigma / R)`` are left out (decision: the second bound drops points whose contour
+   position is uncertain by more than the search radius R, sigma =
+   ``measurement_sigma_mgal``; on weak fields ICCP otherwise chases noise by km).
 2. Rigid transform. The SVD Procrustes / Kabsch solution (:func:`rigid_procrustes`)
    maps the *original* window ``w`` onto the contour points:
    ``min_{R, t} sum_j a_j |R w_j + t - q_j|^2`` with ``det R = +1`` (reflection
@@ -55,7 +59,14 @@ import numpy as np
 
 from gravnav.matchers.base import Fix, Matcher, MatcherConfig
 from gravnav.matchers.registry import register
-from gravnav.matchers.tercom import TrackWindow, _check_common, finest_map, search_radius, window_lag_factor
+from gravnav.matchers.tercom import (
+    TrackWindow,
+    _check_common,
+    finest_map,
+    sanitized,
+    search_radius,
+    window_lag_factor,
+)
 from gravnav.sampling import MatchingSample
 
 
@@ -191,6 +202,37 @@ def endpoint_covariance(Y, grad, s2: float, P_prior, *, rotation: bool) -> np.nd
     return A @ C @ A.T
 
 
+def datum_estimate(gmap, Y, z, *, min_gradient: float) -> float:
+    """Datum offset ``b`` [mGal] of the contour levels ``z - b`` for ``bias = "mean"``.
+
+    Linearizing the projection of each point, ``d_j(b) = a_j - b u_j`` with
+    ``a_j = (z_j - m(y_j)) g_j / |g_j|^2`` and ``u_j = g_j / |g_j|^2``, the
+    translation-only fit ``min_{t, b} sum_j |t - d_j(b)|^2`` gives
+    ``b = sum_j a~_j . u~_j / sum_j |u~_j|^2`` (tilde: minus the mean over j). When
+    the gradients are too alike for that (``sum |u~|^2`` small) b is the mean
+    residual ``mean_j (z_j - m(y_j))``.
+    """
+    m, g = gmap.value_and_gradient(Y)
+    r = z - m
+    g2 = (g * g).sum(axis=-1)
+    ok = np.isfinite(r) & np.isfinite(g2) & (g2 > min_gradient**2)
+    fin = np.isfinite(r)
+    if not fin.any():
+        return 0.0
+    b_mean = float(r[fin].mean())
+    if ok.sum() < 3:
+        return b_mean
+    u = g[ok] / g2[ok, None]
+    a = r[ok, None] * u
+    ut = u - u.mean(axis=0)
+    at = a - a.mean(axis=0)
+    den = float((ut * ut).sum())
+    scale = float((u * u).sum())
+    if not den > 1e-6 * scale:
+        return b_mean
+    return float((at * ut).sum() / den)
+
+
 @dataclass(frozen=True, kw_only=True)
 class IccpConfig(MatcherConfig):
     """ICCP settings (ALGORITHM.md §6).
@@ -274,7 +316,7 @@ class Iccp(Matcher):
     def reset(self, sample: MatchingSample) -> Fix:
         self._window = TrackWindow(self.config.window)
         self._p = np.array(sample.p_ins, dtype=float)
-        self._P = np.array(sample.P_ins, dtype=float)
+        self._P = (self.config.max_radius_m / self.config.kappa) ** 2 * np.eye(2)
         self._has_match = False
         return self._advance(sample, first=True)
 
@@ -288,15 +330,15 @@ class Iccp(Matcher):
         return Fix(k=sample.k, t=sample.t, position=self._p.copy(), covariance=np.array(self._P, dtype=float),
                    matched=matched, diagnostics=base)
 
-    def _levels(self, Y, z):
+    def _levels(self, Y, z, gmin):
+        """Contour levels ``z - b`` [mGal] (``b`` = 0 unless ``bias = "mean"``)."""
         if self.config.bias != "mean":
             return z
-        r = z - self._map.interp(Y)
-        fin = np.isfinite(r)
-        return z - (r[fin].mean() if fin.any() else 0.0)
+        return z - datum_estimate(self._map, Y, z, min_gradient=gmin)
 
     def _advance(self, sample: MatchingSample, *, first: bool) -> Fix:
         cfg = self.config
+        sample = sanitized(sample, self._P)
         ds = np.zeros(2) if first else np.asarray(sample.delta_s, dtype=float)
         if not np.all(np.isfinite(ds)):
             ds = np.zeros(2)
@@ -317,13 +359,14 @@ class Iccp(Matcher):
         if np.isfinite(z).sum() < cfg.min_points:
             return self._fix(sample, matched=True, diag=diag)
         max_step = cfg.max_projection_cells * self._map.cell_size
-        gmin = cfg.min_gradient_mgal_per_km * 1e-3
+        # a point whose contour is uncertain by more than R along its gradient carries no information
+        gmin = max(cfg.min_gradient_mgal_per_km * 1e-3, cfg.measurement_sigma_mgal / R_s)
         Y = W.copy()
         Rot, t = np.eye(2), np.zeros(2)
         ok = np.zeros(len(W), dtype=bool)
         it = 0
         for it in range(1, cfg.max_iterations + 1):
-            Q, G, ok = contour_projection(self._map, Y, self._levels(Y, z), iterations=cfg.newton_iterations,
+            Q, G, ok = contour_projection(self._map, Y, self._levels(Y, z, gmin), iterations=cfg.newton_iterations,
                                           max_step_m=max_step, min_gradient=gmin)
             if ok.sum() < cfg.min_points:
                 diag.update(iterations=it, n_points=int(ok.sum()))

@@ -447,7 +447,7 @@ class ParticleFilter(Matcher):
         L = self.config.window
         start = self._n_seen % L if self._n_seen >= L else 0
         order = (start + np.arange(L)) % L
-        return self._hist[:, order].copy()
+        return self._hist[order].transpose(1, 0, 2).copy()
 
     # ----------------------------------------------------------------- steps
     def reset(self, sample: MatchingSample) -> Fix:
@@ -457,9 +457,10 @@ class ParticleFilter(Matcher):
         P = np.asarray(sample.P_ins, dtype=float)
         pos = p_ins + self.rng.standard_normal((N, 2)) @ _chol2(P).T
         self._pos = pos
-        self._hist = np.zeros((N, L, 2))
-        self._hist[:, 0] = pos
-        self._mv = [np.zeros((N, L)) for _ in range(self._S)]
+        self._hist = np.zeros((L, N, 2))
+        self._hist[0] = pos
+        self._mv = [np.zeros((L, N)) for _ in range(self._S)]
+        self._sq = [np.zeros(N) for _ in range(self._S)]
         self._store_slot(0, self._interp(pos))
         self._log_w = np.full(N, -math.log(N))
         H = _Z_BUFFER_WINDOWS * L
@@ -494,7 +495,7 @@ class ParticleFilter(Matcher):
             r_max = cfg.jump_factor * cfg.max_speed_kn * KNOT * float(sample.dt)
             pos, clipped = physics_pullback(p_prev, pos, r_max)
             n_clip = int(clipped.sum())
-        self._hist[:, slot] = pos
+        self._hist[slot] = pos
 
         if c + 1 < L:  # still collecting the first window
             self._pos = pos
@@ -520,6 +521,8 @@ class ParticleFilter(Matcher):
         self._store_slot(slot, vals)
         if n_regen:
             self._recompute_window(out)
+        if c % L == 0:
+            self._refresh_sums()
         A_p = np.clip(vals[:, -1], 0.0, 1.0) if cfg.suitability else None
         on_map = bool(np.isfinite(vals[:, self._S - 1]).any())
 
@@ -539,8 +542,9 @@ class ParticleFilter(Matcher):
         resampled = n_eff < cfg.resample_threshold * N
         if resampled:
             idx = self._resample(w, self.rng)
-            self._hist = self._hist[idx]
-            self._mv = [m[idx] for m in self._mv]
+            self._hist = np.take(self._hist, idx, axis=1)
+            self._mv = [np.take(m, idx, axis=1) for m in self._mv]
+            self._sq = [q[idx] for q in self._sq]
             pos = self._pos[idx]
             if cfg.suitability:
                 a = np.nan_to_num(A_p[idx], nan=0.0)
@@ -548,13 +552,9 @@ class ParticleFilter(Matcher):
                 pos = pos + sr[:, None] * self.rng.standard_normal((N, 2))
             else:
                 pos = pos + self._sigma_r0 * self.rng.standard_normal((N, 2))
-            import os
-            if os.environ.get("RIGID"):
-                self._relocate(np.ones(N, bool), pos); self._pos = pos; self._recompute_window(np.ones(N, bool))
-            else:
-                self._pos = pos
-                self._hist[:, slot] = pos
-                self._store_slot(slot, self._interp(pos))
+            self._pos = pos
+            self._hist[slot] = pos
+            self._store_slot(slot, self._interp(pos))
             self._log_w = np.full(N, -math.log(N))
             w = np.full(N, 1.0 / N)
 
@@ -576,20 +576,29 @@ class ParticleFilter(Matcher):
         self._spacing[-1] = sp if math.isfinite(sp) and sp > 0 else math.nan
 
     def _store_slot(self, slot: int, vals: np.ndarray) -> None:
-        for s, m in enumerate(self._mv):
-            m[:, slot] = vals[:, s]
+        """Write the map values of ring slot ``slot``, keeping the running sums of squares."""
+        for s, (m, q) in enumerate(zip(self._mv, self._sq)):
+            new = vals[:, s]
+            q += new * new - m[slot] * m[slot]
+            m[slot] = new
 
     def _relocate(self, mask: np.ndarray, new_pos: np.ndarray) -> None:
         """Move particles ``mask`` to ``new_pos``, translating their whole history rigidly."""
         slot = (self._n_seen - 1) % self.config.window
-        shift = new_pos - self._hist[mask, slot]
-        self._hist[mask] += shift[:, None, :]
-        self._hist[mask, slot] = new_pos
+        shift = new_pos - self._hist[slot, mask]
+        self._hist[:, mask] += shift
+        self._hist[slot, mask] = new_pos
 
     def _recompute_window(self, mask: np.ndarray) -> None:
-        full = self._interp(self._hist[mask])  # (n, L, C)
-        for s, m in enumerate(self._mv):
-            m[mask] = full[..., s]
+        full = self._interp(self._hist[:, mask])  # (L, n, C)
+        for s, (m, q) in enumerate(zip(self._mv, self._sq)):
+            m[:, mask] = full[..., s]
+            q[mask] = np.einsum("ij,ij->j", m[:, mask], m[:, mask])
+
+    def _refresh_sums(self) -> None:
+        """Recompute the running sums of squares exactly (bounds rounding drift, heals NaN)."""
+        for m, q in zip(self._mv, self._sq):
+            q[:] = np.einsum("ij,ij->j", m, m)
 
     def _disc_suitability(self, p_ins: np.ndarray, P_ins) -> np.ndarray | None:
         """Mean A over the disc of radius R_INS per disc layer (finest last), or None."""
@@ -643,20 +652,21 @@ class ParticleFilter(Matcher):
             if nfs == 0:
                 continue
             z0 = np.where(fr, zr, 0.0)
-            cross = m @ z0
-            if nfs == L:
-                sq = np.einsum("ij,ij->i", m, m)
-            else:
-                sq = (m * m) @ fr.astype(float)
+            # sum_j f_j (z_j - m_ij)^2 = sum f z^2 - 2 z0 . m_i + sum_j f_j m_ij^2 (running sum of squares)
+            cross = z0 @ m
+            sq = self._sq[s]
+            if nfs < L:
+                miss = m[~fr]
+                sq = sq - np.einsum("ij,ij->j", miss, miss)
             Dg = (z0 @ z0 - 2.0 * cross + sq) / nfs
             if cfg.bias == "mean":
-                mbar = (m @ fr.astype(float)) / nfs
+                mbar = (fr.astype(float) @ m) / nfs
                 Dg = Dg - (z0.sum() / nfs - mbar) ** 2
             Dg = np.maximum(Dg, 0.0)  # rounding; NaN (off-map) propagates
             if cfg.physics and cfg.lambda_p > 0:
                 dz = zc[-1] - zc[-2]
                 if math.isfinite(dz):
-                    Dg = Dg + cfg.lambda_p * (dz - (m[:, slot] - m[:, prev])) ** 2
+                    Dg = Dg + cfg.lambda_p * (dz - (m[slot] - m[prev])) ** 2
             D += beta[s] * Dg
         ll = D * (-0.5 / cfg.sigma_g_mgal**2)
         if cfg.suitability and cfg.eta > 0:

@@ -59,10 +59,11 @@ def normalize_log_weights(log_w) -> np.ndarray:
         When the weights are degenerate (every entry ``-inf``, or NaN / ``+inf`` present).
     """
     log_w = np.asarray(log_w, dtype=float)
-    lse = log_sum_exp(log_w)
-    if not np.isfinite(lse):
-        raise ValueError(f"log_w: degenerate weights (log sum exp = {lse})")
-    return log_w - lse
+    m = np.max(log_w) if log_w.size else -np.inf
+    if not np.isfinite(m) or np.isnan(log_w).any():
+        raise ValueError(f"log_w: degenerate weights (max = {m}, NaN present: {bool(np.isnan(log_w).any())})")
+    d = log_w - m  # exact near the maximum, whatever the magnitude of log_w
+    return d - np.log(np.sum(np.exp(d)))
 
 
 def effective_sample_size(log_w) -> float:
@@ -74,16 +75,20 @@ def effective_sample_size(log_w) -> float:
     return float(np.exp(-log_sum_exp(2.0 * (log_w - lse))))
 
 
-def _cumulative(weights) -> np.ndarray:
+def _normalized(weights) -> np.ndarray:
     w = np.asarray(weights, dtype=float)
     if w.ndim != 1 or w.size == 0:
         raise ValueError(f"weights must be a non-empty 1-D array, got shape {w.shape}")
-    if not np.all(w >= 0) or not np.isfinite(w).all():
+    if not np.isfinite(w).all() or not np.all(w >= 0):
         raise ValueError("weights must be finite and non-negative")
-    c = np.cumsum(w)
-    if not c[-1] > 0:
+    total = w.sum()
+    if not total > 0:
         raise ValueError("weights sum to zero")
-    c /= c[-1]
+    return w / total
+
+
+def _cumulative(weights) -> np.ndarray:
+    c = np.cumsum(_normalized(weights))
     c[-1] = 1.0  # exact, so every u in [0, 1) finds an ancestor
     return c
 
@@ -119,12 +124,11 @@ def multinomial(weights, rng: np.random.Generator, n: int | None = None) -> np.n
 
 def residual(weights, rng: np.random.Generator, n: int | None = None) -> np.ndarray:
     """Residual resampling: ``floor(n w_i)`` deterministic copies, the rest multinomial on the residuals."""
-    c = _cumulative(weights)
-    w = np.diff(c, prepend=0.0)
-    n = c.size if n is None else int(n)
+    w = _normalized(weights)
+    n = w.size if n is None else int(n)
     nw = n * w
     copies = np.floor(nw).astype(np.intp)
-    det = np.repeat(np.arange(c.size), copies)
+    det = np.repeat(np.arange(w.size), copies)
     rest = n - det.size
     if rest <= 0:
         return det[:n]

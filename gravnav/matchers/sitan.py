@@ -2,7 +2,8 @@
 
 State and model
 ---------------
-State ``x = [p_e, p_n]`` (+ ``b`` when ``bias = "state"``): the position estimate
+State ``x = [p_e, p_n]`` (+ ``b`` when ``bias = "state"``, + ``e`` when
+``map_error_state``): the position estimate
 ``p_hat = p_INS + [dx, dy]`` written directly, so that the error-state prediction
 ``[dx, dy]_k = [dx, dy]_{k-1} + w_k`` reads
 
@@ -19,6 +20,12 @@ Measurement ``z = m(p_hat) + b + v``, ``v ~ N(0, R)``, ``R = measurement_sigma_m
     nu = z - m(p_hat^-) - b^-,  H = [dm/dx, dm/dy, 1],  S = H P^- H^T + R,
     K = P^- H^T / S,  x = x^- + K nu,  P = (I - K H) P^- (I - K H)^T + K R K^T (Joseph).
 
+* ``map_error_state = True`` (an option beyond classic SITAN): the map error is a
+  first-order Gauss-Markov state ``e`` along track, ``e_k = phi e_{k-1} + w``,
+  ``phi = exp(-|Delta s_k| / map_error_correlation_m)``, stationary variance
+  ``map_error_sigma_mgal^2``; ``h = m + b + e``, ``H = [grad m, 1, 1]`` and R drops
+  to ``gravimeter_sigma_mgal^2``. Treating a map error correlated over km as white
+  re-uses it at every sample and makes the filter over-confident (ALGORITHM.md §10).
 * ``bias = "mean"``: no bias state; nu is replaced by ``r_k - mean(r_{k-L+1..k})``
   with ``r_j = z_j - m(p_hat_j^-)`` the residuals of the last L = ``window``
   samples (a window-mean datum removal; heuristic: nu is then not white).
@@ -98,6 +105,14 @@ class SitanConfig(MatcherConfig):
         Half-width of the bank grid [m]; None = kappa sqrt(lambda_max(P_INS)).
     bank_memory : float
         Forgetting horizon of the bank log-likelihood [samples].
+    map_error_state : bool
+        Carry the map error as a first-order Gauss-Markov state along track.
+    map_error_sigma_mgal : float
+        Its stationary standard deviation [mGal].
+    map_error_correlation_m : float
+        Its correlation length along track [m].
+    gravimeter_sigma_mgal : float
+        White measurement noise when the map error is a state [mGal].
     """
 
     window: int = 60
@@ -113,6 +128,10 @@ class SitanConfig(MatcherConfig):
     bank_size: int = 1
     bank_span_m: float | None = None
     bank_memory: float = 60.0
+    map_error_state: bool = False
+    map_error_sigma_mgal: float = 1.0
+    map_error_correlation_m: float = 5000.0
+    gravimeter_sigma_mgal: float = 0.5
 
     def __post_init__(self):
         if not (isinstance(self.window, int) and self.window >= 2):
@@ -141,6 +160,14 @@ class SitanConfig(MatcherConfig):
             raise ValueError(f"bank_span_m must be > 0 or None, got {self.bank_span_m!r}")
         if not self.bank_memory >= 1:
             raise ValueError(f"bank_memory must be >= 1, got {self.bank_memory!r}")
+        if not isinstance(self.map_error_state, bool):
+            raise ValueError(f"map_error_state must be a bool, got {self.map_error_state!r}")
+        if not self.map_error_sigma_mgal > 0:
+            raise ValueError(f"map_error_sigma_mgal must be > 0, got {self.map_error_sigma_mgal!r}")
+        if not self.map_error_correlation_m > 0:
+            raise ValueError(f"map_error_correlation_m must be > 0, got {self.map_error_correlation_m!r}")
+        if not self.gravimeter_sigma_mgal > 0:
+            raise ValueError(f"gravimeter_sigma_mgal must be > 0, got {self.gravimeter_sigma_mgal!r}")
 
 
 def plane_fit_slope(gmap, centers, P_pos, *, min_half_width_m: float, half_nodes: int = 2):
@@ -204,7 +231,10 @@ class Sitan(Matcher):
             self._lin_map = scales[0] if scales else self._map
         else:
             self._lin_map = self._map
-        self._n = 3 if config.bias == "state" else 2
+        # state layout: [p_e, p_n, (b), (e_map)]
+        self._ib = 2 if config.bias == "state" else None
+        self._ie = (3 if config.bias == "state" else 2) if config.map_error_state else None
+        self._n = 2 + (self._ib is not None) + (self._ie is not None)
 
     # ---------------------------------------------------------------- helpers
     def _initial(self, p_ins, P_ins, *, bank: bool = True):
@@ -237,8 +267,10 @@ class Sitan(Matcher):
         x[:, :2] = np.asarray(p_ins, dtype=float) + offs
         P = np.zeros((B, self._n, self._n))
         P[:, :2, :2] = Pp
-        if self._n == 3:
-            P[:, 2, 2] = cfg.bias_sigma0_mgal**2
+        if self._ib is not None:
+            P[:, self._ib, self._ib] = cfg.bias_sigma0_mgal**2
+        if self._ie is not None:
+            P[:, self._ie, self._ie] = cfg.map_error_sigma_mgal**2
         return x, P, ll0
 
     def reset(self, sample: MatchingSample) -> Fix:
@@ -257,8 +289,15 @@ class Sitan(Matcher):
             Q = np.zeros((2, 2))
         self._x[:, :2] += ds
         self._P[:, :2, :2] += Q
-        if self._n == 3:
-            self._P[:, 2, 2] += self.config.bias_process_sigma_mgal**2
+        if self._ib is not None:
+            self._P[:, self._ib, self._ib] += self.config.bias_process_sigma_mgal**2
+        if self._ie is not None:  # first-order Gauss-Markov along track
+            ie, cfg = self._ie, self.config
+            phi = math.exp(-float(np.hypot(*ds)) / cfg.map_error_correlation_m)
+            self._x[:, ie] *= phi
+            self._P[:, ie, :] *= phi
+            self._P[:, :, ie] *= phi
+            self._P[:, ie, ie] += (1.0 - phi * phi) * cfg.map_error_sigma_mgal**2
         return self._update(sample)
 
     def _update(self, sample: MatchingSample) -> Fix:
@@ -267,7 +306,8 @@ class Sitan(Matcher):
         z = float(sample.z)
         pos = self._x[:, :2]
         m = self._map.interp(pos)
-        R = np.full(B, cfg.measurement_sigma_mgal**2)
+        sig = cfg.gravimeter_sigma_mgal if self._ie is not None else cfg.measurement_sigma_mgal
+        R = np.full(B, sig**2)
         if cfg.stochastic_linearization:
             g, rv = plane_fit_slope(self._lin_map, pos, self._P[:, :2, :2],
                                     min_half_width_m=0.5 * self._lin_map.cell_size)
@@ -284,15 +324,18 @@ class Sitan(Matcher):
             nu = r - bmean
             bias_est = bmean
         elif cfg.bias == "state":
-            nu = r - self._x[:, 2]
-            bias_est = self._x[:, 2]
+            nu = r - self._x[:, self._ib]
         else:
             nu = r
             bias_est = np.zeros(B)
+        if self._ie is not None:
+            nu = nu - self._x[:, self._ie]
         H = np.zeros((B, n))
         H[:, :2] = np.where(valid[:, None], g, 0.0)
-        if n == 3:
-            H[:, 2] = 1.0
+        if self._ib is not None:
+            H[:, self._ib] = 1.0
+        if self._ie is not None:
+            H[:, self._ie] = 1.0
         PH = np.einsum("bij,bj->bi", self._P, H)
         S = np.einsum("bi,bi->b", H, PH) + R
         nu = np.where(valid, nu, 0.0)
@@ -328,6 +371,8 @@ class Sitan(Matcher):
             self._P[bad] = P0[0]
             self._ll[bad] = self._ll[~bad].min() if (~bad).any() else 0.0
             self._rejections[bad] = 0
+        if cfg.bias == "state":
+            bias_est = self._x[:, self._ib]
         best = int(np.argmax(self._ll))
         pos = self._x[best, :2].copy()
         diag = {

@@ -16,14 +16,15 @@ Search
 ------
 Search radius ``R = clip(kappa sqrt(lambda_max(P_INS,k)), R_min, R_max)`` (kappa = 3)
 or a fixed ``search_radius_m``. Coarse offsets: a square lattice of spacing
-``h = min(grid_step, R/2)`` (``grid_step`` defaults to one map cell) clipped to
-the disc ``|o| <= R`` around the current estimate and (decision) to the INS disc
+``h = min(grid_step, R/2)`` (``grid_step`` defaults to one map cell) around the
+current estimate, clipped to the disc ``|o| <= R`` and (decision) to the INS disc
 ``|p_pred,k + o - p_INS,k| <= R``: R bounds the INS error, so the total correction
 may not leave it (without this the carried corrections random-walk away on weak
 fields). When the two discs do not meet, the lattice is re-centred on the INS
-position. Refinement: ``refine_levels`` times a local
-``(2n+1) x (2n+1)`` lattice of spacing ``h/4, h/16, ...`` around the best offset so far
-(n = ``refine_half_width``, default 2: a 5 x 5 grid spanning +-h/2).
+position. Refinement: ``refine_levels`` (3) times a local ``(2n+1) x (2n+1)``
+lattice of spacing ``h/4, h/16, ...`` around the best offset so far
+(n = ``refine_half_width``, default 2: a 5 x 5 grid spanning +-h/2), clipped to
+the same discs. Near-ties go to the shortest offset (a flat cost keeps the estimate).
 
 For every offset o (vectorized as an array of shape (n_offsets, L)) with
 ``d_j(o) = z_j - m(w_j + o)`` over the valid samples V(o) (finite z and finite m):
@@ -43,17 +44,19 @@ Covariance (decision)
 A Boltzmann-weighted spread of the coarse offsets about the chosen one, with the
 Gaussian white-noise log-likelihood of each offset as energy:
 
-    log w_i = -|V_i| msd_i / (2 sigma^2),      sigma = measurement_sigma_mgal,
+    log w_i = -n_i msd_i / (2 sigma^2),      sigma = measurement_sigma_mgal,
     P = sum_i w_i (o_i - o*)(o_i - o*)^T + (h^2 / 12) I + c_L Q_step,
 
+``n_i = min(|V_i|, independent_samples)`` (default 10: see the config),
 msd_i mean-removed when ``bias = "mean"`` or ``cost = "cor"``, whatever the
 ranking cost. The ``h^2/12`` term is the quantization of the coarse lattice;
 ``c_L = sum_{i<L} (i/L)^2 ~ L/3`` (:func:`window_lag_factor`) the lag of a rigid
-fit behind the last point under a random-walk INS error of step covariance Q_step. The
-model treats the L samples as independent: with a map error correlated along the
-track and a non-rigid INS drift inside the window the real error is larger, so on
-featured maps this covariance is optimistic; on flat maps the cost surface is flat
-and it spreads over the search disc. ``covariance = "none"`` reports None.
+fit behind the last point under a random-walk INS error of step covariance
+Q_step. The model is still white-noise Gaussian: with a map error correlated
+along the track and a smooth, non-rigid INS drift inside the window the real
+error is larger, so on featured maps this covariance is optimistic (median NEES
+~1-9 in the test worlds); on flat maps the cost surface is flat and it spreads
+over the search disc. ``covariance = "none"`` reports None.
 Before the first match and between failed matches the covariance is P_INS, resp.
 the last one grown by Q_step.
 """
@@ -61,7 +64,7 @@ the last one grown by Q_step.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -169,6 +172,20 @@ def window_lag_factor(n: int) -> float:
     return float(np.sum((i / max(int(n), 1)) ** 2))
 
 
+def sanitized(sample: MatchingSample, P_fallback) -> MatchingSample:
+    """``sample`` with non-finite ``delta_s`` / ``Q_step`` replaced by zeros and a
+    non-finite ``P_ins`` by ``P_fallback`` [m^2] (bad INS data never poisons a state)."""
+    ds, Q, P = (np.asarray(a, dtype=float) for a in (sample.delta_s, sample.Q_step, sample.P_ins))
+    if np.all(np.isfinite(ds)) and np.all(np.isfinite(Q)) and np.all(np.isfinite(P)):
+        return sample
+    return replace(
+        sample,
+        delta_s=ds if np.all(np.isfinite(ds)) else np.zeros(2),
+        Q_step=Q if np.all(np.isfinite(Q)) else np.zeros((2, 2)),
+        P_ins=P if np.all(np.isfinite(P)) else np.array(P_fallback, dtype=float),
+    )
+
+
 def best_index(cost: np.ndarray, offsets: np.ndarray) -> int:
     """Index of the minimum cost; near-ties (1e-9 relative) go to the shortest offset."""
     cmin = float(np.min(cost))
@@ -269,6 +286,13 @@ class TercomConfig(MatcherConfig):
         sigma of the Boltzmann weights, sqrt(sigma_g^2 + sigma_map^2) [mGal].
     covariance : {"boltzmann", "none"}
         Reported covariance (see the module docstring).
+    independent_samples : float or None
+        Number of independent measurements a window is taken to hold in the
+        Boltzmann weights [-]; None = every valid sample. Default 10 (decision):
+        the map error is correlated along track, so 60 samples are far fewer
+        independent ones; measured in the synthetic test worlds this keeps the
+        median NEES below ~8 on flat fields (15-21 with every sample) and leaves
+        it unchanged on featured ones, where the lattice and lag terms dominate.
     """
 
     window: int = 60
@@ -286,6 +310,7 @@ class TercomConfig(MatcherConfig):
     min_samples: int = 5
     measurement_sigma_mgal: float = math.sqrt(0.5**2 + 1.0**2)
     covariance: str = "boltzmann"
+    independent_samples: float | None = 10.0
 
     def __post_init__(self):
         _check_common(self)
@@ -305,6 +330,8 @@ class TercomConfig(MatcherConfig):
             raise ValueError(f"min_samples must be an integer >= 3, got {self.min_samples!r}")
         if self.min_samples > self.window:
             raise ValueError(f"min_samples must be <= window, got {self.min_samples!r} > {self.window!r}")
+        if self.independent_samples is not None and not self.independent_samples > 0:
+            raise ValueError(f"independent_samples must be > 0 or None, got {self.independent_samples!r}")
         if self.covariance not in ("boltzmann", "none"):
             raise ValueError(f"covariance must be 'boltzmann' or 'none', got {self.covariance!r}")
 
@@ -362,7 +389,7 @@ class Tercom(Matcher):
     def reset(self, sample: MatchingSample) -> Fix:
         self._window = TrackWindow(self.config.window)
         self._p = np.array(sample.p_ins, dtype=float)
-        self._P = np.array(sample.P_ins, dtype=float)
+        self._P = (self.config.max_radius_m / self.config.kappa) ** 2 * np.eye(2)
         self._has_match = False
         return self._advance(sample, first=True)
 
@@ -371,6 +398,7 @@ class Tercom(Matcher):
 
     def _advance(self, sample: MatchingSample, *, first: bool) -> Fix:
         cfg = self.config
+        sample = sanitized(sample, self._P)
         ds = np.zeros(2) if first else np.asarray(sample.delta_s, dtype=float)
         if not np.all(np.isfinite(ds)):
             ds = np.zeros(2)
@@ -404,7 +432,8 @@ class Tercom(Matcher):
         # keep the total correction inside the INS disc |p_pred + o - p_ins| <= R
         c = self._p - np.asarray(sample.p_ins, dtype=float)
         inside = np.hypot(*(coarse + c).T) <= R + 1e-9 * h
-        if not inside.any():  # the carried correction left the disc: search around the INS position
+        recentred = not inside.any()
+        if recentred:  # the carried correction left the disc: search around the INS position
             coarse = coarse - c
             coarse = coarse[np.hypot(*(coarse + c).T) <= R + 1e-9 * h]
         else:
@@ -421,7 +450,10 @@ class Tercom(Matcher):
         for _ in range(cfg.refine_levels):
             step = step / 4.0
             loc = local_offsets(best, step, cfg.refine_half_width)
+            keep = ((np.hypot(*loc.T) <= R) | recentred) & (np.hypot(*(loc + c).T) <= R)
             cost_l, ok_l, _ = self._evaluate(W, z, loc, n_needed)
+            ok_l &= keep
+            cost_l = np.where(keep, cost_l, np.inf)
             n_eval += len(loc)
             j = int(np.argmin(cost_l))
             if ok_l[j] and cost_l[j] < best_cost:
@@ -431,7 +463,10 @@ class Tercom(Matcher):
         self._has_match = True
         if cfg.covariance == "boltzmann":
             e = stats_c["msd_centered"] if (cfg.removes_mean or cfg.cost == "cor") else stats_c["msd"]
-            logw = np.where(ok_c, -stats_c["n_valid"] * e / (2.0 * cfg.measurement_sigma_mgal**2), -np.inf)
+            nv = stats_c["n_valid"].astype(float)
+            if cfg.independent_samples is not None:
+                nv = np.minimum(nv, float(cfg.independent_samples))
+            logw = np.where(ok_c, -nv * e / (2.0 * cfg.measurement_sigma_mgal**2), -np.inf)
             w = np.exp(logw - logw.max())
             w /= w.sum()
             dv = coarse - best
