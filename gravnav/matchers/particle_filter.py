@@ -15,9 +15,13 @@ name            suitability   multiscale   physics   what it is
 State
 -----
 ``N`` particles: positions ``p^(i)`` (N, 2) [m], normalized log-weights (N,), the
-ancestry-preserving history of the last ``L`` positions (ring buffer (N, L, 2),
-copied with the particle on resampling) and, per scale, the map values along that
-history (ring buffers (N, L)), so a step interpolates only the new positions.
+ancestry-preserving history of the last ``L`` positions (ring buffer (L, N, 2),
+copied with the particle on resampling by one index gather) and, per scale, the map
+values along that history (ring buffers (L, N)) with their running sums of squares,
+so a step interpolates only the new positions and evaluates
+``sum_j f_j (z_j - m_ij)^2 = sum_j f_j z_j^2 - 2 (f z) . m_i + sum_j f_j m_ij^2`` with
+one matrix-vector product per scale (``f`` the finite-z mask; the sums of squares are
+recomputed exactly every L steps).
 
 Per matching sample k (ALGORITHM.md §5)
 ---------------------------------------
@@ -34,8 +38,8 @@ Per matching sample k (ALGORITHM.md §5)
 4. *Residuals* per scale s: ``z^(s)`` is the measured sequence low-passed along
    track with ``sigma_samples = sigma_s cell / spacing`` (spacing = mean
    ``speed dt`` over the window; :func:`gravnav.maps.pyramid.lowpass_sequence` over
-   the last ``4 L`` samples). ``D_g = mean_j (z^(s)_j - m_s(p_j))^2`` along the
-   particle's own history, the mean over the samples with finite z (``bias="mean"``:
+   the last ``4 L`` samples, or all of them while fewer).
+   ``D_g = mean_j (z^(s)_j - m_s(p_j))^2`` along the particle's own history, the mean over the samples with finite z (``bias="mean"``:
    the window mean of ``z^(s) - m_s`` is removed first, i.e. ``D_g`` is the residual
    variance); ``D_p = (Delta z^(s)_k - Delta m_s,k)^2`` with ``Delta`` the change
    from sample k-1 to k [mGal^2] (``physics`` on; 0 when either z is missing);
@@ -56,7 +60,8 @@ Decisions beyond the text
 -------------------------
 * Matching starts at the L-th sample (``window`` samples incl. the reset one). Before
   that the particles (drawn from ``N(p_INS,0, P_INS,0)`` at reset) are only
-  propagated (steps 2-3); the fix is the INS position with ``P_INS``, ``matched=False``.
+  propagated (steps 2-3); the fix is the INS position with ``P_INS``, ``matched=False``
+  (the diagnostics still report the search radius and ``A_bar``).
 * Step 1's region is the disc at time k, so regeneration is applied to the
   propagated (and physics-limited) particles, before the residuals. A regenerated
   particle's whole history is translated with it (a rigidly shifted track), its
@@ -194,6 +199,11 @@ class ParticleFilterConfig(MatcherConfig):
         for f in ("n_particles", "window"):
             v = getattr(self, f)
             need(isinstance(v, (int, np.integer)) and not isinstance(v, bool), f, "an integer")
+        for f in ("kappa", "mu_R", "jump_factor", "max_speed_kn", "lambda_p", "sigma_g_mgal", "eta", "eps_A",
+                  "resample_threshold", "roughening_sigma0_cells"):
+            v = getattr(self, f)
+            need(isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and math.isfinite(v),
+                 f, "a finite number")
         need(self.n_particles >= 1, "n_particles", ">= 1")
         need(self.window >= 2, "window", ">= 2 [samples]")
         need(self.kappa > 0, "kappa", "> 0")
@@ -421,12 +431,22 @@ class ParticleFilter(Matcher):
         self._sigmas = tuple(float(sig[s]) for s in use)
         self._cell = float(self._scales[-1].cell_size)
         self._sigma_r0 = cfg.roughening_sigma0_cells * self._cell
-        # interpolators: values of the used scales (+ finest A), and A of the disc layers
-        layers = list(self._scales) + ([self._suit[-1]] if cfg.suitability else [])
+        # one interpolator for every layer: channels 0..S-1 the used scales, S the finest A,
+        # S+1.. the A of the coarser used scales (adaptive beta only)
+        layers = list(self._scales)
+        disc = []
+        if self._suit is not None:
+            layers.append(self._suit[-1])
+            disc = [S]
+            if self._adaptive:
+                layers.extend(self._suit[:-1])
+                disc = list(range(S + 1, 2 * S)) + [S]
+        self._disc_channels = np.array(disc, dtype=np.intp)  # coarse .. fine
         self._interp = _interpolator(layers)
         self._S = S
-        disc_layers = list(self._suit) if self._adaptive else ([self._suit[-1]] if self._suit is not None else [])
-        self._disc_interp = _interpolator(disc_layers) if disc_layers else None
+        L = cfg.window
+        #: ``zc[_ring_order[shift]]`` is ``np.roll(zc, shift)``: chronological -> ring order
+        self._ring_order = (np.arange(L)[None, :] - np.arange(L)[:, None]) % L
         self._resample = get_resampler(cfg.resampler)
         self._ready = False
 
@@ -461,7 +481,8 @@ class ParticleFilter(Matcher):
         self._hist[0] = pos
         self._mv = [np.zeros((L, N)) for _ in range(self._S)]
         self._sq = [np.zeros(N) for _ in range(self._S)]
-        self._store_slot(0, self._interp(pos))
+        vals, _, A_bar, R_k = self._evaluate(pos, p_ins, P)
+        self._store_slot(0, vals)
         self._log_w = np.full(N, -math.log(N))
         H = _Z_BUFFER_WINDOWS * L
         self._z = np.full(H, np.nan)
@@ -472,7 +493,7 @@ class ParticleFilter(Matcher):
         self._estimate = p_ins.copy()
         self._cov = P.copy()
         self._ready = True
-        return self._ins_fix(sample, pos, 0, 0)
+        return self._ins_fix(sample, R_k, A_bar, 0)
 
     def step(self, sample: MatchingSample) -> Fix:
         if not self._ready:
@@ -497,18 +518,17 @@ class ParticleFilter(Matcher):
             n_clip = int(clipped.sum())
         self._hist[slot] = pos
 
-        if c + 1 < L:  # still collecting the first window
+        # 1. search region (at time k; without suitability R_k = R_INS, for the fallback only)
+        vals, A_bars, A_bar, R_k = self._evaluate(pos, p_ins, sample.P_ins)
+
+        if c + 1 < L:  # still collecting the first window: propagate only
             self._pos = pos
-            self._store_slot(slot, self._interp(pos))
+            self._store_slot(slot, vals)
             self._estimate = p_ins.copy()
             self._cov = np.asarray(sample.P_ins, dtype=float).copy()
-            return self._ins_fix(sample, pos, 0, n_clip)
+            return self._ins_fix(sample, R_k, A_bar, n_clip)
 
-        # 1. search region (at time k) and regeneration
-        A_bars = self._disc_suitability(p_ins, sample.P_ins)
-        A_bar = float(A_bars[-1]) if A_bars is not None else float("nan")
-        _, R_k = search_radius(sample.P_ins, cfg.kappa, cfg.mu_R if cfg.suitability else 0.0,
-                               A_bar if cfg.suitability else 1.0)
+        # regeneration
         n_regen = 0
         if cfg.suitability:
             pos, out = regenerate_outside(pos, p_ins, R_k, self.rng)
@@ -517,13 +537,12 @@ class ParticleFilter(Matcher):
                 self._relocate(out, pos[out])
                 self._log_w[out] = -math.log(N)
         self._pos = pos
-        vals = self._interp(pos)
         self._store_slot(slot, vals)
-        if n_regen:
-            self._recompute_window(out)
+        if n_regen:  # their whole window, the new slot included
+            vals[out] = self._recompute_window(out)[slot]
         if c % L == 0:
             self._refresh_sums()
-        A_p = np.clip(vals[:, -1], 0.0, 1.0) if cfg.suitability else None
+        A_p = np.clip(vals[:, self._S], 0.0, 1.0) if cfg.suitability else None
         on_map = bool(np.isfinite(vals[:, self._S - 1]).any())
 
         # 4.-5. residuals and weights
@@ -589,37 +608,56 @@ class ParticleFilter(Matcher):
         self._hist[:, mask] += shift
         self._hist[slot, mask] = new_pos
 
-    def _recompute_window(self, mask: np.ndarray) -> None:
+    def _recompute_window(self, mask: np.ndarray) -> np.ndarray:
+        """Re-interpolate the whole window of particles ``mask``; returns the values (L, n, C)."""
         full = self._interp(self._hist[:, mask])  # (L, n, C)
         for s, (m, q) in enumerate(zip(self._mv, self._sq)):
             m[:, mask] = full[..., s]
-            q[mask] = np.einsum("ij,ij->j", m[:, mask], m[:, mask])
+            q[mask] = np.einsum("ij,ij->j", full[..., s], full[..., s])
+        return full
 
     def _refresh_sums(self) -> None:
         """Recompute the running sums of squares exactly (bounds rounding drift, heals NaN)."""
         for m, q in zip(self._mv, self._sq):
             q[:] = np.einsum("ij,ij->j", m, m)
 
-    def _disc_suitability(self, p_ins: np.ndarray, P_ins) -> np.ndarray | None:
-        """Mean A over the disc of radius R_INS per disc layer (finest last), or None."""
-        if self._disc_interp is None:
-            return None
-        r_ins, _ = search_radius(P_ins, self.config.kappa, 0.0, 1.0)
-        a = self._disc_interp(p_ins + r_ins * _UNIT_DISC)  # (64, C)
+    def _evaluate(self, pos: np.ndarray, p_ins: np.ndarray, P_ins):
+        """Every layer at the particles, and step 1's search region, in one interpolation.
+
+        Returns
+        -------
+        vals : ndarray, shape (N, C)
+            Layer values at ``pos`` (channels: see ``__init__``).
+        A_bars : ndarray, shape (n_disc,), or None
+            Mean A over the disc ``|p - p_INS| <= R_INS`` per disc layer (coarse .. finest).
+        A_bar : float
+            The finest scale's (NaN without suitability layers).
+        R_k : float
+            Search radius [m] (``R_INS`` when ``suitability`` is off).
+        """
+        cfg = self.config
+        r_ins, _ = search_radius(P_ins, cfg.kappa, 0.0, 1.0)
+        if not self._disc_channels.size:
+            return self._interp(pos), None, float("nan"), r_ins
+        n = pos.shape[0]
+        allv = self._interp(np.concatenate([pos, p_ins + r_ins * _UNIT_DISC]))
+        a = allv[n:, self._disc_channels]
         f = np.isfinite(a)
-        n = f.sum(axis=0)
-        s = np.where(f, np.clip(a, 0.0, 1.0), 0.0).sum(axis=0)
-        return np.where(n > 0, s / np.maximum(n, 1), 0.0)
+        cnt = f.sum(axis=0)
+        A_bars = np.where(cnt > 0, np.where(f, np.clip(a, 0.0, 1.0), 0.0).sum(axis=0) / np.maximum(cnt, 1), 0.0)
+        A_bar = float(A_bars[-1])
+        R_k = r_ins * (1.0 + cfg.mu_R * (1.0 - A_bar)) if cfg.suitability else r_ins
+        return allv[:n], A_bars, A_bar, R_k
 
     def _measured(self, s: int, spacing: float) -> np.ndarray:
-        """The measured sequence at used scale ``s`` over the buffer (chronological)."""
+        """The measured sequence at used scale ``s`` (chronological, the samples seen so far in the buffer)."""
+        z = self._z[max(0, self._z.size - self._n_seen) :]
         sig = self._sigmas[s]
         if sig == 0.0:
-            return self._z
+            return z
         am = getattr(self.maps, "along_track_sigma_samples", None)
         sigma = am(self._scale_index[s], spacing) if am is not None else sig * self._scales[s].cell_size / spacing
-        zs = lowpass_sequence(self._z, float(sigma))
-        return np.where(np.isfinite(self._z), zs, np.nan)
+        return lowpass_sequence(z, float(sigma))  # NaN exactly where z is NaN
 
     def _log_likelihood(self, c: int, slot: int, A_bars, A_p) -> np.ndarray | None:
         """Steps 4-5 without the prior: ``-D_ms / (2 sigma_g^2) [+ eta log(eps_A + A)]``; None if no data."""
@@ -645,7 +683,7 @@ class ParticleFilter(Matcher):
             if beta[s] == 0.0:
                 continue
             zc = self._measured(s, spacing)[-L:]
-            zr = np.roll(zc, shift)
+            zr = zc[self._ring_order[shift]]
             fr = np.isfinite(zr)
             nfs = int(fr.sum())
             m = self._mv[s]
@@ -693,10 +731,9 @@ class ParticleFilter(Matcher):
         diag = self._diagnostics(0.0, R_k, A_bar, False, n_regen, n_clip, True, on_map)
         return Fix(k=sample.k, t=sample.t, position=est.copy(), covariance=C.copy(), matched=True, diagnostics=diag)
 
-    def _ins_fix(self, sample, pos, n_regen, n_clip) -> Fix:
+    def _ins_fix(self, sample, R_k, A_bar, n_clip) -> Fix:
         on_map = bool(np.isfinite(self._scales[-1].interp(np.asarray(sample.p_ins, dtype=float))))
-        diag = self._diagnostics(float(self.config.n_particles), float("nan"), float("nan"), False, n_regen, n_clip,
-                                 False, on_map)
+        diag = self._diagnostics(float(self.config.n_particles), R_k, A_bar, False, 0, n_clip, False, on_map)
         return Fix(k=sample.k, t=sample.t, position=np.array(sample.p_ins, dtype=float),
                    covariance=np.array(sample.P_ins, dtype=float), matched=False, diagnostics=diag)
 

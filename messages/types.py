@@ -1,0 +1,516 @@
+"""Message types of the gravnav bus: one frozen keyword-only dataclass per message.
+
+Every message carries the header of :class:`Message` (schema version, run id,
+publisher id, per-publisher sequence number, int-ns stamp) followed by its payload.
+Units follow ``gravnav/conventions.py``: positions are local ENU metres about the
+map origin, ``[..., 0]`` east and ``[..., 1]`` north; gravity in mGal; times in
+integer nanoseconds. The field annotations are the single source of the codec
+(``messages/codec.py``) and of the JSON Schemas (``messages/schema.py``); each class's
+``Attributes`` section is the field documentation copied into the schemas.
+
+Constructors normalize values (numpy scalars to Python scalars, array-likes to
+read-only C-ordered float64 arrays, lists to tuples, dicts copied) and raise
+TypeError / ValueError naming the bad field. Equality compares content: arrays with
+``array_equal`` (NaN equals NaN), floats with NaN equal to NaN. Messages holding
+arrays or dicts are not hashable.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Annotated, ClassVar, Literal, get_type_hints
+
+import numpy as np
+
+from messages.fields import Bounds, FieldSpec, Shape, Spec, spec_from_hint
+
+#: Version of the wire contract written by this code (the ``v`` key on the wire).
+SCHEMA_VERSION = 1
+#: Versions the decoder accepts.
+SUPPORTED_SCHEMA_VERSIONS = frozenset({SCHEMA_VERSION})
+
+Count = Annotated[int, Bounds(ge=0)]
+NonNegative = Annotated[float, Bounds(ge=0.0)]
+Positive = Annotated[float, Bounds(gt=0.0)]
+Vec2 = Annotated[np.ndarray, Shape(2)]
+Mat2 = Annotated[np.ndarray, Shape(2, 2)]
+Vector = Annotated[np.ndarray, Shape(None)]
+Points = Annotated[np.ndarray, Shape(None, 2)]
+Grid = Annotated[np.ndarray, Shape(None, None)]
+Scalars = dict[str, bool | int | float | str]
+
+ControlCommand = Literal["start", "stop", "end_of_stream", "shutdown"]
+ServiceState = Literal["starting", "ready", "running", "done", "error"]
+ErrorCode = Literal["bad_request", "unknown_map", "unknown_scale", "outside_map", "too_large", "internal"]
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Message:
+    """Header common to every message (abstract: publish one of the subclasses).
+
+    Attributes
+    ----------
+    schema_version : int
+        Version of the wire contract (``SCHEMA_VERSION``); the ``v`` key on the wire.
+    run_id : str
+        Identifier of the bench run the message belongs to ("" for run-independent
+        services such as a shared map server).
+    publisher : str
+        Identifier of the publishing process instance, unique on the bus.
+    seq : int
+        Sequence number of this message among the messages of the same kind from the
+        same publisher: 0, 1, 2, ... without holes; receivers count gaps.
+    stamp_ns : int
+        Wall-clock publication time [ns] since the Unix epoch.
+    """
+
+    KIND: ClassVar[str] = ""
+    _FIELDS: ClassVar[tuple[FieldSpec, ...]] = ()
+    _NORMALIZERS: ClassVar[tuple] = ()
+    _WIRE_CHECKS: ClassVar[tuple] = ()
+
+    schema_version: int = SCHEMA_VERSION
+    run_id: str
+    publisher: str
+    seq: Count
+    stamp_ns: Count
+
+    def __post_init__(self):
+        normalizers = type(self)._NORMALIZERS
+        if not normalizers:
+            raise TypeError(f"{type(self).__name__} is not a registered message type")
+        values = self.__dict__  # frozen: assign through the instance dict, as dataclasses do
+        for name, normalize in normalizers:
+            values[name] = normalize(values[name], name)
+        if self.schema_version not in SUPPORTED_SCHEMA_VERSIONS:
+            raise ValueError(f"schema_version must be one of {sorted(SUPPORTED_SCHEMA_VERSIONS)}, got {self.schema_version}")
+        self._check()
+
+    def _check(self) -> None:
+        """Cross-field checks of a subclass (raise ValueError naming the field)."""
+
+    def __eq__(self, other):
+        if type(other) is not type(self):
+            return NotImplemented
+        return all(f.spec.equal(getattr(self, f.name), getattr(other, f.name)) for f in self._FIELDS)
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class InsSolution(Message):
+    """Dead-reckoned INS navigation solution (the drifting prior).
+
+    Attributes
+    ----------
+    t_ns : int
+        Time of validity [ns] on the run clock.
+    position : ndarray (2,) float64
+        INS position, east / north about the map origin [m].
+    velocity : ndarray (2,) float64
+        INS velocity, east / north [m/s].
+    covariance : ndarray (2, 2) float64
+        Position error covariance claimed by the INS [m^2].
+    """
+
+    KIND: ClassVar[str] = "ins"
+    t_ns: int
+    position: Vec2
+    velocity: Vec2
+    covariance: Mat2
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class GravitySample(Message):
+    """One gravimeter measurement of the gravity anomaly.
+
+    Attributes
+    ----------
+    t_ns : int
+        Time of validity [ns] on the run clock.
+    anomaly_mgal : float
+        Measured gravity anomaly [mGal]; NaN = no valid measurement.
+    """
+
+    KIND: ClassVar[str] = "gravity"
+    t_ns: int
+    anomaly_mgal: float
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Truth(Message):
+    """True vehicle state (for the evaluator and the recorder only, never for matchers).
+
+    Attributes
+    ----------
+    t_ns : int
+        Time of validity [ns] on the run clock.
+    position : ndarray (2,) float64
+        True position, east / north about the map origin [m].
+    velocity : ndarray (2,) float64
+        True velocity, east / north [m/s].
+    """
+
+    KIND: ClassVar[str] = "truth"
+    t_ns: int
+    position: Vec2
+    velocity: Vec2
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Fix(Message):
+    """Position fix of one matcher at one matching sample.
+
+    Attributes
+    ----------
+    matcher : str
+        Name of the matcher that produced the fix (as in the key ``fix/<matcher>``).
+    k : int
+        Index of the matching sample (0-based) in the run.
+    t_ns : int
+        Time of validity [ns] on the run clock.
+    position : ndarray (2,) float64
+        Estimated position, east / north about the map origin [m].
+    covariance : ndarray (2, 2) float64 or None
+        Estimated position error covariance [m^2]; null when the matcher gives none.
+    matched : bool
+        True when the fix comes from a match; false when it is the INS prior passed on.
+    diagnostics : dict of str to bool, int, float or str
+        Matcher-specific diagnostics (e.g. effective sample size, match residual [mGal]).
+    compute_ms : float
+        Wall-clock compute time of this step [ms].
+    """
+
+    KIND: ClassVar[str] = "fix"
+    matcher: str
+    k: Count
+    t_ns: int
+    position: Vec2
+    covariance: Mat2 | None
+    matched: bool
+    diagnostics: Scalars
+    compute_ms: NonNegative
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class MapInfo(Message):
+    """Description of a map served on ``gravnav/map/<map>/info``.
+
+    Attributes
+    ----------
+    map_name : str
+        Name of the map (as in the key ``gravnav/map/<map>``).
+    content_hash : str
+        Hash of the finest grid's content (``GravityMap.content_hash()``).
+    n_scales : int
+        Number of scales of the multi-scale pyramid (scale 0 coarsest, n_scales-1 finest).
+    shape : array of 2 int
+        Grid shape (ny, nx) [nodes] of every scale.
+    x0, y0 : float
+        East / north coordinate of node (0, 0) [m]; rows run south to north.
+    dx, dy : float
+        Node spacing east / north [m], > 0.
+    lon0, lat0 : float or None
+        Geographic origin of the local frame [deg]; null for a purely local map.
+    sigmas_cells : array of float
+        Gaussian low-pass sigma of each scale [cells]; 0 for the finest.
+    method : str
+        Interpolation method of the map service (e.g. "bilinear", "bicubic").
+    """
+
+    KIND: ClassVar[str] = "map_info"
+    map_name: str
+    content_hash: str
+    n_scales: Annotated[int, Bounds(ge=1)]
+    shape: tuple[Count, Count]
+    x0: float
+    y0: float
+    dx: Positive
+    dy: Positive
+    lon0: float | None
+    lat0: float | None
+    sigmas_cells: tuple[NonNegative, ...]
+    method: str
+
+    def _check(self):
+        if len(self.sigmas_cells) != self.n_scales:
+            raise ValueError(f"sigmas_cells must have n_scales={self.n_scales} entries, got {len(self.sigmas_cells)}")
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class TileRequest(Message):
+    """Query payload for ``gravnav/map/<map>/tile``: the nodes of one scale inside a box.
+
+    Attributes
+    ----------
+    map_name : str
+        Name of the map.
+    scale : int
+        Scale index (0 coarsest .. n_scales-1 finest).
+    x_min, x_max : float
+        East extent of the requested box [m].
+    y_min, y_max : float
+        North extent of the requested box [m].
+    """
+
+    KIND: ClassVar[str] = "tile_request"
+    map_name: str
+    scale: Count
+    x_min: float
+    x_max: float
+    y_min: float
+    y_max: float
+
+    def _check(self):
+        if not self.x_min <= self.x_max:
+            raise ValueError(f"x_min must be <= x_max, got {self.x_min} > {self.x_max}")
+        if not self.y_min <= self.y_max:
+            raise ValueError(f"y_min must be <= y_max, got {self.y_min} > {self.y_max}")
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class TileReply(Message):
+    """Reply to a `TileRequest`: a sub-grid of one scale and its suitability.
+
+    Attributes
+    ----------
+    map_name : str
+        Name of the map.
+    scale : int
+        Scale index of the tile.
+    x0, y0 : float
+        East / north coordinate of the tile's node (0, 0) [m]; rows run south to north.
+    dx, dy : float
+        Node spacing east / north [m], > 0.
+    values : ndarray (ny, nx) float64
+        Gravity anomaly at the nodes [mGal]; NaN = no coverage.
+    suitability : ndarray (ny, nx) float64
+        Matching suitability index A in [0, 1] at the nodes (ALGORITHM.md §4); NaN = unknown.
+    """
+
+    KIND: ClassVar[str] = "tile_reply"
+    map_name: str
+    scale: Count
+    x0: float
+    y0: float
+    dx: Positive
+    dy: Positive
+    values: Grid
+    suitability: Grid
+
+    def _check(self):
+        if self.suitability.shape != self.values.shape:
+            raise ValueError(f"suitability must have the shape of values {self.values.shape}, got {self.suitability.shape}")
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class PointRequest(Message):
+    """Query payload for ``gravnav/map/<map>/point``: anomaly and gradient at points.
+
+    Attributes
+    ----------
+    map_name : str
+        Name of the map.
+    scale : int
+        Scale index (0 coarsest .. n_scales-1 finest).
+    points : ndarray (n, 2) float64
+        Query points, east / north about the map origin [m].
+    """
+
+    KIND: ClassVar[str] = "point_request"
+    map_name: str
+    scale: Count
+    points: Points
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class PointReply(Message):
+    """Reply to a `PointRequest`, one row per requested point.
+
+    Attributes
+    ----------
+    values : ndarray (n,) float64
+        Interpolated anomaly [mGal]; NaN outside the map or its coverage.
+    gradients : ndarray (n, 2) float64
+        Anomaly gradient east / north [mGal/m]; NaN outside.
+    """
+
+    KIND: ClassVar[str] = "point_reply"
+    values: Vector
+    gradients: Points
+
+    def _check(self):
+        if self.gradients.shape[0] != self.values.shape[0]:
+            raise ValueError(f"gradients must have one row per value ({self.values.shape[0]}), got {self.gradients.shape[0]}")
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class ErrorReply(Message):
+    """Reply to a query that cannot be answered.
+
+    Attributes
+    ----------
+    code : str
+        Machine-readable reason: "bad_request", "unknown_map", "unknown_scale",
+        "outside_map", "too_large" or "internal".
+    message : str
+        Human-readable explanation.
+    """
+
+    KIND: ClassVar[str] = "error"
+    code: ErrorCode
+    message: str
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Metrics(Message):
+    """Live accuracy of one matcher, published by the evaluator after each scored fix.
+
+    Attributes
+    ----------
+    matcher : str
+        Name of the matcher.
+    k : int
+        Matching sample index of the latest scored fix.
+    error_m : float
+        Horizontal position error of the latest fix [m].
+    rmse_m : float
+        Root-mean-square horizontal error over the scored fixes so far [m].
+    n : int
+        Number of fixes scored so far.
+    """
+
+    KIND: ClassVar[str] = "metrics"
+    matcher: str
+    k: Count
+    error_m: float
+    rmse_m: float
+    n: Count
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Control(Message):
+    """Run control on ``gravnav/<run>/control``.
+
+    Attributes
+    ----------
+    command : str
+        "start", "stop", "end_of_stream" or "shutdown".
+    detail : dict of str to bool, int, float or str
+        Command arguments; end_of_stream carries the last sequence number published
+        per message kind (e.g. {"ins": 999, "gravity": 999}).
+    """
+
+    KIND: ClassVar[str] = "control"
+    command: ControlCommand
+    detail: Scalars
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class ServiceStatus(Message):
+    """Health and counters of one service, on ``gravnav/<run>/status/<service>``.
+
+    Attributes
+    ----------
+    service : str
+        Service name (e.g. "simulator", "matcher").
+    state : str
+        "starting", "ready", "running", "done" or "error".
+    received : int
+        Messages received so far.
+    published : int
+        Messages published so far.
+    dropped_malformed : int
+        Received payloads dropped because they failed to decode.
+    gaps : int
+        Sequence numbers missing from the received streams.
+    detail : dict of str to bool, int, float or str
+        Service-specific extra information (e.g. an error text).
+    """
+
+    KIND: ClassVar[str] = "status"
+    service: str
+    state: ServiceState
+    received: Count
+    published: Count
+    dropped_malformed: Count
+    gaps: Count
+    detail: Scalars
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class RunInfo(Message):
+    """Description of a run, published at its start for recorders and evaluators.
+
+    Attributes
+    ----------
+    scenario : str
+        Scenario name.
+    seed : int
+        Root random seed of the run.
+    config_json : str
+        The resolved run configuration as a JSON document.
+    matchers : array of str
+        Names of the matchers taking part.
+    """
+
+    KIND: ClassVar[str] = "run_info"
+    scenario: str
+    seed: int
+    config_json: str
+    matchers: tuple[str, ...]
+
+
+#: Every message type, in a fixed order.
+MESSAGE_TYPES: tuple[type[Message], ...] = (
+    InsSolution,
+    GravitySample,
+    Truth,
+    Fix,
+    MapInfo,
+    TileRequest,
+    TileReply,
+    PointRequest,
+    PointReply,
+    ErrorReply,
+    Metrics,
+    Control,
+    ServiceStatus,
+    RunInfo,
+)
+#: Message type by its ``KIND``.
+MESSAGE_BY_KIND: dict[str, type[Message]] = {cls.KIND: cls for cls in MESSAGE_TYPES}
+
+#: Wire key of a field whose map key differs from its attribute name.
+WIRE_NAMES = {"schema_version": "v"}
+#: Map keys every message has before its fields.
+RESERVED_WIRE_KEYS = ("kind",)
+
+
+def _compile_fields(cls: type[Message]) -> tuple[FieldSpec, ...]:
+    hints = get_type_hints(cls, include_extras=True)
+    return tuple(
+        FieldSpec(f.name, WIRE_NAMES.get(f.name, f.name), spec_from_hint(hints[f.name])) for f in dataclasses.fields(cls)
+    )
+
+
+def _register() -> None:
+    assert len(MESSAGE_BY_KIND) == len(MESSAGE_TYPES), "duplicate KIND"
+    for cls in MESSAGE_TYPES:
+        cls._FIELDS = _compile_fields(cls)
+        cls._NORMALIZERS = tuple((f.name, f.spec.normalize) for f in cls._FIELDS)
+        cls._WIRE_CHECKS = tuple(
+            (f.name, f.spec.from_wire) for f in cls._FIELDS if type(f.spec).from_wire is not Spec.from_wire
+        )
+        assert cls.KIND and not {f.wire for f in cls._FIELDS} & set(RESERVED_WIRE_KEYS), cls
+
+
+_register()
+
+
+def message_fields(cls: type[Message]) -> tuple[FieldSpec, ...]:
+    """The field specs of a message type, header first, in wire order."""
+    if cls not in MESSAGE_TYPES:
+        raise TypeError(f"{cls!r} is not a message type")
+    return cls._FIELDS
