@@ -86,7 +86,8 @@ def load_experiment(name: str, *, matchers: list[str] | None = None, overrides: 
         desc, ref = data.get("description", ""), data.get("reference", "")
     elif name in preset_names() or name.endswith(".toml"):
         runs_data = [{"scenario": name}]
-        desc, ref = "", "simulation"
+        desc = ""
+        ref = "scenarios" if name in ("strong", "flat", "striped") else "simulation"
     else:
         raise ConfigError(
             f"preset: unknown {name!r}; experiments: {', '.join(experiment_names())}; "
