@@ -71,7 +71,7 @@ def array_ext_payload(a: np.ndarray) -> bytes:
         name = a.dtype.str
         if name not in _DTYPE_HEADERS:
             raise TypeError(f"cannot encode an array of dtype {a.dtype}")
-    if len(a.shape) > 15:
+    if len(a.shape) > _MAX_NDIM:
         raise TypeError(f"cannot encode an array of {len(a.shape)} dimensions")
     data = a.tobytes()
     shape = bytes((0x90 | len(a.shape),)) + b"".join(_msgpack_uint(n) for n in a.shape)
@@ -91,7 +91,7 @@ def encode(msg: Message) -> bytes:
     bytes
         The msgpack map described in ``messages/WIRE.md``.
     """
-    fields = type(msg)._FIELDS if isinstance(msg, Message) else ()
+    fields = type(msg).__dict__.get("_FIELDS") if isinstance(msg, Message) else None
     if not fields:
         raise TypeError(f"cannot encode {type(msg).__name__}: not a message type")
     values = msg.__dict__
@@ -191,7 +191,8 @@ def decode(data: bytes, expected: type | tuple[type, ...] | None = None) -> Mess
         wire = {f.wire for f in fields}
         missing = sorted(wire - doc.keys())
         extra = sorted(doc.keys() - wire - {"kind"})
-        raise DecodeError(f"{kind}: missing fields {missing}, unknown fields {extra}")
+        problems = ([f"missing fields {missing}"] if missing else []) + ([f"unknown fields {extra}"] if extra else [])
+        raise DecodeError(f"{kind}: " + ", ".join(problems))
     try:
         values = {f.name: doc[f.wire] for f in fields}
         for name, from_wire in cls._WIRE_CHECKS:

@@ -40,11 +40,12 @@ FLOAT64 = "<f8"
 
 @dataclass(frozen=True)
 class Shape:
-    """Array shape marker for ``Annotated[np.ndarray, Shape(2, 2)]``; ``None`` = any length."""
+    """Array shape marker for ``Annotated[np.ndarray, Shape("n", 2)]``: an int is a fixed
+    length, a str names a free dimension (any length >= 0)."""
 
-    dims: tuple[int | None, ...]
+    dims: tuple[int | str, ...]
 
-    def __init__(self, *dims: int | None):
+    def __init__(self, *dims: int | str):
         object.__setattr__(self, "dims", tuple(dims))
 
 
@@ -139,7 +140,7 @@ class FloatSpec(Spec):
         return value
 
     def equal(self, a, b):
-        return a == b or (math.isnan(a) and math.isnan(b))
+        return type(b) is float and (a == b or (math.isnan(a) and math.isnan(b)))
 
     def json(self):
         return {"type": "number", **self.bounds.json()}
@@ -178,17 +179,17 @@ class BoolSpec(Spec):
 
 @dataclass(frozen=True)
 class ArraySpec(Spec):
-    """A float64 array of a fixed rank; ``None`` dims are free."""
+    """A float64 array of a fixed rank; str dims are free, int dims fixed."""
 
-    dims: tuple[int | None, ...]
+    dims: tuple[int | str, ...]
     dtype: str = FLOAT64
 
     def __post_init__(self):
         object.__setattr__(self, "_np_dtype", np.dtype(self.dtype))
-        object.__setattr__(self, "_fixed", None not in self.dims)
+        object.__setattr__(self, "_fixed", all(type(d) is int for d in self.dims))
 
     def shape_text(self) -> str:
-        return "(" + ", ".join("n" if d is None else str(d) for d in self.dims) + ("," if len(self.dims) == 1 else "") + ")"
+        return "(" + ", ".join(str(d) for d in self.dims) + ("," if len(self.dims) == 1 else "") + ")"
 
     def normalize(self, value, name):
         # Decoded arrays (np.frombuffer over immutable bytes) are kept as they are;
@@ -208,7 +209,7 @@ class ArraySpec(Spec):
         if self._fixed:
             bad = value.shape != self.dims
         else:
-            bad = value.ndim != len(self.dims) or any(d is not None and d != n for d, n in zip(self.dims, value.shape))
+            bad = value.ndim != len(self.dims) or any(type(d) is int and d != n for d, n in zip(self.dims, value.shape))
         if bad:
             raise ValueError(f"{name} must have shape {self.shape_text()}, got {value.shape}")
         return value
@@ -224,7 +225,9 @@ class ArraySpec(Spec):
         return a.shape == b.shape and a.dtype == b.dtype and bool(np.array_equal(a, b, equal_nan=True))
 
     def json(self):
-        shape_items = [{"type": "integer", "minimum": 0} if d is None else {"const": d} for d in self.dims]
+        shape_items = [
+            {"const": d} if type(d) is int else {"description": d, "type": "integer", "minimum": 0} for d in self.dims
+        ]
         return {
             "type": "object",
             "x-msgpack-ext": 1,

@@ -35,9 +35,9 @@ NonNegative = Annotated[float, Bounds(ge=0.0)]
 Positive = Annotated[float, Bounds(gt=0.0)]
 Vec2 = Annotated[np.ndarray, Shape(2)]
 Mat2 = Annotated[np.ndarray, Shape(2, 2)]
-Vector = Annotated[np.ndarray, Shape(None)]
-Points = Annotated[np.ndarray, Shape(None, 2)]
-Grid = Annotated[np.ndarray, Shape(None, None)]
+Vector = Annotated[np.ndarray, Shape("n")]
+Points = Annotated[np.ndarray, Shape("n", 2)]
+Grid = Annotated[np.ndarray, Shape("ny", "nx")]
 Scalars = dict[str, bool | int | float | str]
 
 ControlCommand = Literal["start", "stop", "end_of_stream", "shutdown"]
@@ -77,10 +77,10 @@ class Message:
     stamp_ns: Count
 
     def __post_init__(self):
-        normalizers = type(self)._NORMALIZERS
+        normalizers = type(self).__dict__.get("_NORMALIZERS")  # set on registered types only, not inherited
         if not normalizers:
             raise TypeError(f"{type(self).__name__} is not a registered message type")
-        values = self.__dict__  # frozen: assign through the instance dict, as dataclasses do
+        values = self.__dict__  # frozen, no __slots__: normalize in place through the instance dict
         for name, normalize in normalizers:
             values[name] = normalize(values[name], name)
         if self.schema_version not in SUPPORTED_SCHEMA_VERSIONS:

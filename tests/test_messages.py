@@ -179,7 +179,7 @@ scalars = st.one_of(st.booleans(), st.integers(-(2**63), 2**63 - 1), finite_or_n
 
 @settings(max_examples=40, deadline=None)
 @given(diag=st.dictionaries(st.text(max_size=8), scalars, max_size=6), cov=st.booleans(), n=st.integers(0, 5))
-def test_fix_and_point_reply_round_trip(diag, cov, n, data=None):
+def test_fix_and_point_reply_round_trip(diag, cov, n):
     fix = Fix(
         **HEADER,
         matcher="m",
@@ -225,9 +225,8 @@ def test_sensible_leniency_int_for_float_and_float32():
     assert msg.anomaly_mgal == -12.0 and type(msg.anomaly_mgal) is float
     as_f32 = msgpack.packb(raw("gravity"), use_single_float=True)
     assert as_f32 != fixture("gravity") and decode(as_f32) == EXAMPLES["gravity"]  # -12.375 is exact in float32
-    doc = raw("ins")
-    doc["run_id"], doc = doc.pop("run_id"), dict(reversed(list(doc.items())))  # any key order is fine
-    assert decode(pack(doc)) == EXAMPLES["ins"]
+    reordered = dict(reversed(list(raw("ins").items())))  # any key order is fine
+    assert pack(reordered) != fixture("ins") and decode(pack(reordered)) == EXAMPLES["ins"]
 
 
 # --- strictness -------------------------------------------------------------------
@@ -265,7 +264,7 @@ BAD_PAYLOADS = {
     "float where int": mutated("ins", t_ns=41.0),
     "bool where int": mutated("ins", seq=True),
     "negative seq": mutated("ins", seq=-1),
-    "int beyond uint64 range is rejected by int64 check": mutated("ins", stamp_ns=2**64 - 1),
+    "uint64 beyond the int64 range": mutated("ins", stamp_ns=2**64 - 1),
     "bool where float": mutated("gravity", anomaly_mgal=True),
     "str where float": mutated("gravity", anomaly_mgal="1.0"),
     "nil where float": mutated("gravity", anomaly_mgal=None),
@@ -422,6 +421,14 @@ def test_messages_are_frozen_and_the_base_is_abstract():
         Message(**HEADER)
     with pytest.raises(TypeError):
         encode(object())  # type: ignore[arg-type]
+
+    @dataclasses.dataclass(frozen=True, kw_only=True, eq=False)
+    class Unregistered(GravitySample):
+        KIND = "gravity2"
+        extra: int = 0
+
+    with pytest.raises(TypeError, match="not a registered message type"):
+        Unregistered(**HEADER, t_ns=0, anomaly_mgal=1.0)
     with pytest.raises(TypeError):
         GravitySample(**HEADER, t_ns=0)  # missing field  # type: ignore[call-arg]
 
