@@ -116,9 +116,10 @@ def print_table(results: dict) -> None:
         print(f"\n{name}: {len(results['seeds'])} seed(s)"
               + (f", full-state PCRLB {bound:.0f} m" if bound else "")
               + (f", gradient along track {sc['gradient_rms_mgal_per_km']:.2f} mGal/km" if sc.get("gradient_rms_mgal_per_km") else ""))
-        print(f"{'matcher':24s} {'RMSE m':>8s} {'final m':>8s} {'p95 m':>8s} {'success':>8s} {'ms/step':>8s} {'diverged':>8s}")
+        width = max(24, *(len(label) + 1 for label in sc["matchers"]))
+        print(f"{'matcher':{width}s} {'RMSE m':>8s} {'final m':>8s} {'p95 m':>8s} {'success':>8s} {'ms/step':>8s} {'diverged':>8s}")
         for label, row in sc["matchers"].items():
-            print(f"{label:24s} {row['rmse_m']:8.0f} {row['final_m']:8.0f} {row['p95_m']:8.0f} "
+            print(f"{label:{width}s} {row['rmse_m']:8.0f} {row['final_m']:8.0f} {row['p95_m']:8.0f} "
                   f"{row['success_rate'] * 100:7.1f}% {row['step_ms_median']:8.2f} {row['diverged_runs']:8d}")
 
 
