@@ -90,8 +90,6 @@ def scenario_section(name: str, sc: dict, reference: str, n_seeds: int) -> list[
         lines += ["", "Paper Table 4 (success rate, s/step): " + "; ".join(
             f"{k} {v[0] * 100:.1f}% / {v[1]:.2f} s" for k, v in PAPER_ABLATION.items())]
     if paper:
-        ref_ins = paper.get("ins")
-        ours_ins = ins
         pm = paper.get("pc-mapf-gm")
         rows = []
         for other in ("tercom", "iccp", "ins"):
@@ -102,7 +100,6 @@ def scenario_section(name: str, sc: dict, reference: str, n_seeds: int) -> list[
                 )
         if rows:
             lines += ["", "Ratios (maps and tracks differ from the paper's, so compare ratios, not metres): " + "; ".join(rows) + "."]
-        del ref_ins, ours_ins
     lines.append("")
     return lines
 

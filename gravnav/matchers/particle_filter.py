@@ -91,21 +91,7 @@ from gravnav.matchers.registry import register
 from gravnav.matchers.resampling import RESAMPLERS, get_resampler, log_sum_exp
 from gravnav.sampling import MatchingSample
 
-try:
-    from gravnav.maps.pyramid import lowpass_sequence
-except ImportError:  # pragma: no cover - the pyramid module is part of the tree
-    from scipy.ndimage import gaussian_filter1d
-
-    def lowpass_sequence(z, sigma_samples):
-        """NaN-aware along-track Gaussian low-pass (fallback of the pyramid's)."""
-        z = np.asarray(z, dtype=float)
-        if sigma_samples == 0:
-            return z.copy()
-        f = np.isfinite(z)
-        num = gaussian_filter1d(np.where(f, z, 0.0), sigma_samples, mode="nearest")
-        den = gaussian_filter1d(f.astype(float), sigma_samples, mode="nearest")
-        with np.errstate(invalid="ignore", divide="ignore"):
-            return np.where(f, num / den, np.nan)
+from gravnav.maps.pyramid import lowpass_sequence
 
 
 #: Points of the unit disc used to average A over the search disc (sunflower pattern).
