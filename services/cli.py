@@ -7,6 +7,9 @@ Examples
     gravnav scenario plot paper-sim --out paper-sim.png
     gravnav experiment --preset paper-sim --seeds 10 --out runs/paper-sim
     gravnav bench
+    gravnav replay runs/bench-paper-sim-seed0/session.mcap
+    gravnav serve map --preset paper-sim --mode client --connect tcp/127.0.0.1:7447
+    gravnav mcap info runs/bench-paper-sim-seed0/session.mcap
     gravnav data where
 """
 
@@ -18,10 +21,15 @@ import sys
 import time
 from pathlib import Path
 
+SERVICES = ("router", "map", "simulator", "replayer", "matcher", "recorder", "evaluator")
+
 EXAMPLES = {
     "scenario": "gravnav scenario show paper-sim --set trajectory.duration_h=2",
     "experiment": "gravnav experiment --preset paper-sim --seeds 10 --out runs/paper-sim",
     "bench": "gravnav bench --preset paper-sim --seed 0 --out runs/bench",
+    "replay": "gravnav replay runs/bench/session.mcap --out runs/replay",
+    "serve": "gravnav serve matcher --run RUN --matcher pf --mode client --connect tcp/127.0.0.1:7447",
+    "mcap": "gravnav mcap info runs/bench/session.mcap",
     "data": "gravnav data fetch AK_gulf_grav.nc",
     "benchmark": "gravnav benchmark matchers --json runs/bench-matchers.json",
     "matchers": "gravnav matchers",
@@ -131,14 +139,89 @@ def cmd_experiment(args) -> int:
     return 0
 
 
+def _external(items) -> dict[str, str]:
+    out = {}
+    for item in items or []:
+        label, sep, cmd = item.partition("=")
+        if not sep or not label or not cmd:
+            raise SystemExit(f"gravnav bench: --external must be LABEL=COMMAND, got {item!r}")
+        out[label] = cmd
+    return out
+
+
+def print_bus_summary(results: dict) -> None:
+    bench, bus = results.get("bench", {}), results.get("bus", {})
+    eos = bus.get("end_of_stream", {})
+    print(f"\nbench: {bench.get('wall_s', float('nan')):.1f} s wall ({bench.get('ready_s', float('nan')):.1f} s to ready, "
+          f"{bench.get('stream_s', float('nan')):.1f} s streaming), {eos.get('epochs', '?')} epochs")
+    gaps = sum(s["gaps"] for s in bus.get("streams", []))
+    print(f"messages seen by the evaluator: {sum(s['received'] for s in bus.get('streams', []))}, gaps {gaps}, "
+          f"dropped malformed {bus.get('evaluator', {}).get('dropped_malformed', 0)}")
+    rec = bench.get("recorder") or {}
+    if rec:
+        print(f"recorder: {rec.get('messages', rec.get('written', '?'))} messages written, gaps {rec.get('gaps', '?')}")
+    rows = bus.get("matchers", {})
+    if rows:
+        print(f"{'matcher':24s} {'fixes':>6s} {'gaps':>5s} {'latency median ms':>18s} {'p99 ms':>8s}")
+        for label, r in rows.items():
+            med, p99 = r.get("latency_ms_median"), r.get("latency_ms_p99")
+            print(f"{label:24s} {r['fixes_received']:6d} {r['message_gaps']:5d} "
+                  f"{med if med is not None else float('nan'):18.2f} {p99 if p99 is not None else float('nan'):8.2f}")
+
+
 def cmd_bench(args) -> int:
-    # Until the distributed bench lands, `gravnav bench` runs the offline experiment of one seed.
+    from services.launcher import Bench, LiveTable, expected_samples, simulated_plan
+
     matchers = args.matchers.split(",") if args.matchers else None
     out = Path(args.out or f"runs/bench-{args.preset}-seed{args.seed}")
-    print(f"gravnav bench: offline run of '{args.preset}', seed {args.seed} (the distributed bus is not built yet)")
-    run_experiment(args.preset, seeds=1, seed0=args.seed, out=out, matchers=matchers, overrides=_overrides(args.set),
-                   workers=1)
+    plan = simulated_plan(args.preset, out=out, seed=args.seed, matchers=matchers, overrides=args.set,
+                          realtime=args.realtime, external=_external(args.external), router=args.router,
+                          timeout_s=args.timeout, log_level=args.log_level)
+    print(f"gravnav bench: run {plan.run_id}, '{args.preset}' seed {args.seed}, matchers "
+          f"{', '.join(plan.labels + list(plan.external))} -> {out}", flush=True)
+    results = Bench(plan, live=LiveTable(expected_samples(plan))).run()
+    print_table(results)
+    print_bus_summary(results)
+    print(f"\nwrote {out / 'results.json'}, {out / 'report.md'} and {out / 'session.mcap'}")
     return 0
+
+
+def cmd_replay(args) -> int:
+    from services.launcher import Bench, LiveTable, replay_plan, compare_with_recording
+
+    out = Path(args.out or (Path(args.mcap).parent / "replay"))
+    plan = replay_plan(Path(args.mcap), out=out, matchers=args.matchers.split(",") if args.matchers else None,
+                       realtime=args.realtime, timeout_s=args.timeout, log_level=args.log_level)
+    print(f"gravnav replay: {args.mcap} as run {plan.run_id}, matchers {', '.join(plan.labels)} -> {out}", flush=True)
+    results = Bench(plan, live=LiveTable(0)).run()
+    print_table(results)
+    verdict = compare_with_recording(Path(args.mcap), out / "session.mcap", plan.labels)
+    results["replay"] = verdict
+    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    print("\nreplay against the recording:")
+    for label, v in verdict["matchers"].items():
+        print(f"  {label:24s} {v['fixes']:5d} fixes  {'identical' if v['identical'] else 'DIFFERENT: ' + v['first_difference']}")
+    return 0 if verdict["identical"] else 1
+
+
+def cmd_serve(args) -> int:
+    import importlib
+
+    module = importlib.import_module(f"services.{args.service}")
+    return int(module.main(args.args) or 0)
+
+
+def cmd_mcap(args) -> int:
+    from services import mcap_tools
+
+    if args.action == "info":
+        print(mcap_tools.info_text(Path(args.file)))
+        return 0
+    if args.action == "recover":
+        out = Path(args.out or Path(args.file).with_suffix(".recovered.mcap"))
+        print(mcap_tools.recover(Path(args.file), out))
+        return 0
+    raise SystemExit(f"gravnav mcap: unknown action {args.action!r}")
 
 
 # ---------------------------------------------------------------- data
@@ -216,13 +299,39 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--set", action="append", metavar="FIELD=VALUE", help="override a scenario field (repeatable)")
     ex.set_defaults(func=cmd_experiment)
 
-    be = add("bench", "run the navigation bench and print the comparison table")
-    be.add_argument("--preset", default="paper-sim")
-    be.add_argument("--matchers", help="comma-separated matcher names")
-    be.add_argument("--seed", type=int, default=0)
+    be = add("bench", "run the distributed navigation bench on this host and print the comparison table")
+    be.add_argument("--preset", default="paper-sim", help="scenario preset or TOML file (default paper-sim)")
+    be.add_argument("--matchers", help="comma-separated matcher labels (default ins,tercom,iccp,sitan,pf,pc-mapf-gm)")
+    be.add_argument("--seed", type=int, default=0, help="run seed (default 0)")
     be.add_argument("--out", help="run folder (default runs/bench-PRESET-seedS)")
     be.add_argument("--set", action="append", metavar="FIELD=VALUE", help="override a scenario field (repeatable)")
+    be.add_argument("--realtime", type=float, default=0.0, metavar="X", help="pace the sensors at X times real time (default: as fast as possible)")
+    be.add_argument("--external", action="append", metavar="LABEL=COMMAND",
+                    help="also start a matcher from a shell command; {connect} {run} {label} {python} are substituted (repeatable)")
+    be.add_argument("--router", metavar="ENDPOINT", help="use this running router instead of starting one")
+    be.add_argument("--timeout", type=float, default=900.0, help="give up after this long streaming [s]")
+    be.add_argument("--log-level", default="INFO", help="log level of the services (logs in RUN/logs/)")
     be.set_defaults(func=cmd_bench)
+
+    rp = add("replay", "re-run the matchers of a recorded session and check they reproduce the recorded fixes")
+    rp.add_argument("mcap", help="session.mcap of a bench run")
+    rp.add_argument("--out", help="run folder (default: replay/ beside the recording)")
+    rp.add_argument("--matchers", help="comma-separated labels (default: those recorded)")
+    rp.add_argument("--realtime", type=float, default=0.0, metavar="X")
+    rp.add_argument("--timeout", type=float, default=900.0)
+    rp.add_argument("--log-level", default="INFO")
+    rp.set_defaults(func=cmd_replay)
+
+    sv = add("serve", "run one service of the bus (router, map, simulator, replayer, matcher, recorder, evaluator)")
+    sv.add_argument("service", choices=SERVICES)
+    sv.add_argument("args", nargs=argparse.REMAINDER, help="the service's own options (see gravnav serve NAME --help)")
+    sv.set_defaults(func=cmd_serve)
+
+    mc = add("mcap", "summarize or recover an MCAP recording")
+    mc.add_argument("action", choices=["info", "recover"])
+    mc.add_argument("file")
+    mc.add_argument("--out", help="`recover`: output file (default FILE.recovered.mcap)")
+    mc.set_defaults(func=cmd_mcap)
 
     da = add("data", "find or fetch the public gravity grids and tracks")
     da.add_argument("action", choices=["where", "list", "fetch"])

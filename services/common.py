@@ -223,6 +223,10 @@ class ServiceRuntime:
         possible in the main thread; skipped elsewhere). Restored on exit.
     logger : logging.Logger, optional
         Default ``gravnav.services.<service>``.
+    announce : bool
+        Declare the liveliness token when the session opens (default). A service
+        that must first load data or declare its subscribers passes False and calls
+        :meth:`announce` when it is ready: the token then means "ready".
 
     Attributes
     ----------
@@ -245,6 +249,7 @@ class ServiceRuntime:
         run_id: str = "",
         handle_signals: bool = True,
         logger: logging.Logger | None = None,
+        announce: bool = True,
     ):
         self.service = keys.check_chunk(service, "service")
         self.instance = keys.check_chunk(instance, "instance id") if instance is not None else new_instance_id(service)
@@ -262,6 +267,7 @@ class ServiceRuntime:
         self._counts = {"received": 0, "published": 0, "dropped_malformed": 0, "handler_errors": 0}
         self._old_handlers: dict = {}
         self.last_signal: int | None = None
+        self._announce_on_open = announce
 
     # -- lifecycle
     def __enter__(self) -> "ServiceRuntime":
@@ -281,7 +287,8 @@ class ServiceRuntime:
         t0 = time.perf_counter()
         try:
             self.session = zenoh.open(self._config if self._config is not None else zenoh_config())
-            self._token = self.session.liveliness().declare_token(keys.alive(self.service, self.instance))
+            if self._announce_on_open:
+                self.announce()
         except BaseException:
             self.close()
             raise
@@ -312,6 +319,13 @@ class ServiceRuntime:
         for sig, old in self._old_handlers.items():
             signal.signal(sig, old)
         self._old_handlers.clear()
+
+    def announce(self) -> None:
+        """Declare the liveliness token ``gravnav/alive/<service>/<id>`` (once)."""
+        session = self._require_open()
+        if self._token is None:
+            self._token = session.liveliness().declare_token(keys.alive(self.service, self.instance))
+            log_event(self.log, "announced", service=self.service, instance=self.instance)
 
     def _safe_undeclare(self, ent) -> None:
         obj = ent._pub if isinstance(ent, BusPublisher) else ent
@@ -422,6 +436,32 @@ class ServiceRuntime:
             self._entities.append(sub)
         log_event(self.log, "subscriber_declared", key=key, raw=raw)
         return sub
+
+    def queryable(self, key: str, handler: Callable[[zenoh.Query], None]) -> zenoh.Queryable:
+        """Declare a callback queryable on ``key``; undeclared when the runtime closes.
+
+        An exception of ``handler`` is counted in ``handler_errors``, logged, and
+        answered with ``reply_err`` (the querier gets an error, never silence).
+        """
+        session = self._require_open()
+
+        def on_query(query: zenoh.Query) -> None:
+            self._count("received")
+            try:
+                handler(query)
+            except Exception as exc:
+                self._count("handler_errors")
+                log_event(self.log, "handler_error", logging.ERROR, key=str(query.key_expr), error=repr(exc)[:200])
+                try:
+                    query.reply_err(f"internal error: {exc!r}"[:500].encode())
+                except Exception:  # the query may already be answered or dropped
+                    pass
+
+        q = session.declare_queryable(key, on_query)
+        with self._lock:
+            self._entities.append(q)
+        log_event(self.log, "queryable_declared", key=key)
+        return q
 
     def unsubscribe(self, sub: zenoh.Subscriber) -> None:
         """Undeclare a subscriber made by :meth:`subscribe`."""

@@ -93,23 +93,42 @@ def score_run(run: MatcherRun, p_true: np.ndarray, *, score_from: int, success_r
     return row
 
 
-def run_task(config: ScenarioConfig, seed: int, cases: tuple[Case, ...], score_from: int = DEFAULT_SCORE_FROM):
-    """Build the world of ``(config, seed)`` and run every case; returns rows, tracks and the bound."""
+def assemble_task(world: World, samples: list[MatchingSample], runs: list[MatcherRun], truths: list[np.ndarray],
+                  score_from: int = DEFAULT_SCORE_FROM) -> dict:
+    """Score matcher runs of one world and add the bound: the task result of :func:`run_task`.
+
+    Parameters
+    ----------
+    world : World
+    samples : list of MatchingSample
+        The run's matching samples (for the reference track and the bound).
+    runs : list of MatcherRun
+    truths : list of ndarray, shape (len(run.fixes), 2)
+        True position at each fix of each run [m].
+    score_from : int
+        First scored matching sample.
+    """
     from gravnav.experiment.bound import accuracy_bounds
 
-    world = build_world(config, seed)
-    samples = world.matching_samples()
     t = np.array([s.t for s in samples])
-    p_true = world.truth_at(t)
-    rows, tracks = {}, {"t": t, "truth": p_true, "ins": np.array([s.p_ins for s in samples])}
-    for case in cases:
-        run = run_case(world, case, samples)
-        rows[case.label] = score_run(run, p_true, score_from=score_from, success_radius_m=config.experiment.success_radius_m)
-        tracks[case.label] = run.positions
-        tracks[case.label + ".cov"] = run.covariances
+    rows, tracks = {}, {"t": t, "truth": world.truth_at(t), "ins": np.array([s.p_ins for s in samples])}
+    for run, p_true in zip(runs, truths):
+        rows[run.label] = score_run(run, p_true, score_from=score_from,
+                                    success_radius_m=world.config.experiment.success_radius_m)
+        tracks[run.label] = run.positions
+        tracks[run.label + ".cov"] = run.covariances
     bounds = accuracy_bounds(world, samples, score_from=score_from, per_sample=True)
     tracks["pcrlb"] = bounds.pop("pcrlb_per_sample_m")
-    return {"scenario": config.name, "seed": int(seed), "rows": rows, "bounds": bounds, "tracks": tracks}
+    return {"scenario": world.config.name, "seed": int(world.seed), "rows": rows, "bounds": bounds, "tracks": tracks}
+
+
+def run_task(config: ScenarioConfig, seed: int, cases: tuple[Case, ...], score_from: int = DEFAULT_SCORE_FROM):
+    """Build the world of ``(config, seed)`` and run every case; returns rows, tracks and the bound."""
+    world = build_world(config, seed)
+    samples = world.matching_samples()
+    p_true = world.truth_at(np.array([s.t for s in samples]))
+    runs = [run_case(world, case, samples) for case in cases]
+    return assemble_task(world, samples, runs, [p_true] * len(runs), score_from)
 
 
 def default_workers() -> int:

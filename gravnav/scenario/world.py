@@ -68,6 +68,20 @@ def reference_maps(cfg: MapConfig) -> MultiScaleMap:
     )
 
 
+def belief_model_for(config: ScenarioConfig, maps: MultiScaleMap) -> InsErrorModel:
+    """The matcher's belief INS error model for ``config`` over ``maps`` (a fresh object)."""
+    return InsErrorModel(config.belief_grade, latitude_of(maps.finest))
+
+
+def matching_sampler_for(config: ScenarioConfig, maps: MultiScaleMap) -> MatchingSampler:
+    """A fresh streaming sampler with the belief model and the interval of ``config``.
+
+    The offline runner and the matcher service both build their sampler here, so
+    they form bit-identical matching samples from the same raw epochs.
+    """
+    return MatchingSampler(belief_model_for(config, maps), match_interval_s=config.sampling.match_interval_s)
+
+
 def latitude_of(ref: GravityMap) -> float:
     """Latitude of the map origin [deg] (the INS error model needs one)."""
     return float(ref.frame.lat0) if ref.frame is not None else SYNTHETIC_LATITUDE_DEG
@@ -147,11 +161,11 @@ class World:
 
     def belief_model(self) -> InsErrorModel:
         """A fresh belief INS error model for a matcher (never the simulator's object)."""
-        return InsErrorModel(self.config.belief_grade, latitude_of(self.reference))
+        return belief_model_for(self.config, self.maps)
 
     def sampler(self) -> MatchingSampler:
         """A fresh streaming sampler with the belief model and the scenario's interval."""
-        return MatchingSampler(self.belief_model(), match_interval_s=self.config.sampling.match_interval_s)
+        return matching_sampler_for(self.config, self.maps)
 
     def matching_samples(self) -> list[MatchingSample]:
         """All matching samples of the run, formed by the same streaming sampler a service uses."""

@@ -1,0 +1,270 @@
+"""The evaluator service: live metrics per matcher and the run's results file.
+
+It fetches the run description, rebuilds the run's world for the accuracy bound
+(the PCRLB needs the true track's gradients and the INS model; the world is
+deterministic in config and seed), and then listens to ``truth``, every
+``fix/<matcher>``, the services' ``status`` and ``control``. Each fix is scored at
+once against the truth of the same ``t_ns`` and a ``metrics`` message goes out
+(the live table). When every expected matcher has said ``done`` and delivered
+its fixes (or ``--finish-timeout`` passes after ``end_of_stream``), it writes into
+``--out``:
+
+* ``results.json``: the schema of ``gravnav experiment`` (one seed) plus a ``bus``
+  section: message counts and sequence gaps per stream, malformed drops, per
+  matcher ``message_gaps`` and the end-to-end latency from the gravity sample to
+  the fix (median, p99 [ms]);
+* ``tracks/<scenario>-seed<k>.npz``, ``report.md`` and the error plot,
+
+and publishes a ``done`` status naming the results file.
+
+Command line::
+
+    python -m services.evaluator --run RUN --out runs/bench --mode client --connect tcp/127.0.0.1:7447
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from messages import keys
+from messages.types import Control, Fix, Metrics, RunInfo, ServiceStatus, Truth
+from services.common import ServiceRuntime, add_zenoh_args, log_event, setup_logging, zenoh_config_from_args
+
+
+class FixBook:
+    """Thread-safe store of the truth stream and every matcher's fixes of one run."""
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.truth: dict[int, np.ndarray] = {}
+        self.fixes: dict[str, list[Fix]] = {}
+        self.received_ns: dict[str, list[int]] = {}
+        self.pending: dict[str, list[Fix]] = {}
+        self.sq_err: dict[str, float] = {}
+        self.n_scored: dict[str, int] = {}
+        self.done: dict[str, ServiceStatus] = {}
+        self.eos: Control | None = None
+        self.statuses: dict[str, ServiceStatus] = {}
+
+    def add_truth(self, msg: Truth) -> list[Fix]:
+        """Store a truth sample; return the pending fixes it lets us score."""
+        with self.lock:
+            self.truth[msg.t_ns] = msg.position
+            ready = []
+            for label, fixes in self.pending.items():
+                keep = []
+                for f in fixes:
+                    (ready if f.t_ns in self.truth else keep).append(f)
+                self.pending[label] = keep
+            return ready
+
+    def add_fix(self, msg: Fix) -> bool:
+        """Store a fix; True when its truth is already known (score it now)."""
+        with self.lock:
+            self.fixes.setdefault(msg.matcher, []).append(msg)
+            self.received_ns.setdefault(msg.matcher, []).append(time.time_ns())
+            if msg.t_ns in self.truth:
+                return True
+            self.pending.setdefault(msg.matcher, []).append(msg)
+            return False
+
+    def score(self, msg: Fix) -> tuple[float, float, int]:
+        """Error [m] of a fix and the matcher's running RMSE [m] over its scored fixes."""
+        with self.lock:
+            err = float(np.hypot(*(msg.position - self.truth[msg.t_ns])))
+            n = self.n_scored[msg.matcher] = self.n_scored.get(msg.matcher, 0) + 1
+            self.sq_err[msg.matcher] = self.sq_err.get(msg.matcher, 0.0) + err * err
+            return err, float(np.sqrt(self.sq_err[msg.matcher] / n)), n
+
+
+def latency_ms(fixes: list[Fix]) -> dict:
+    """End-to-end latency gravity sample -> fix [ms]: median and p99 (publication stamps)."""
+    lat = [(f.stamp_ns - int(f.diagnostics["bus.gravity_stamp_ns"])) / 1e6 for f in fixes
+           if "bus.gravity_stamp_ns" in f.diagnostics]
+    if not lat:
+        return {}
+    a = np.array(lat)
+    return {"latency_ms_median": float(np.median(a)), "latency_ms_p99": float(np.percentile(a, 99)),
+            "latency_ms_max": float(a.max())}
+
+
+def matcher_run(label: str, fixes: list[Fix]):
+    """The library's ``MatcherRun`` of a matcher's bus fixes (ordered by k)."""
+    from gravnav.experiment.runner import MatcherRun
+    from gravnav.matchers.base import Fix as LibFix
+
+    fixes = sorted(fixes, key=lambda f: f.k)
+    lib = [LibFix(k=f.k, t=f.t_ns / 1e9, position=np.array(f.position), covariance=None if f.covariance is None else np.array(f.covariance),
+                  matched=f.matched, diagnostics=dict(f.diagnostics)) for f in fixes]
+    return MatcherRun(label, lib, np.array([f.compute_ms for f in fixes], dtype=float))
+
+
+def bus_section(rt: ServiceRuntime, book: FixBook, labels: list[str], wall_s: float) -> dict:
+    """Message counts, gaps and latency of the run as this evaluator saw them."""
+    streams = []
+    for (kind, publisher), st in sorted(rt.tracker.streams().items()):
+        streams.append({"kind": kind, "publisher": publisher, "received": st.received, "gaps": st.gaps,
+                        "late": st.late, "duplicates": st.duplicates, "last_seq": st.next_expected - 1})
+    per_matcher = {}
+    for label in labels:
+        fixes = book.fixes.get(label, [])
+        pubs = {f.publisher for f in fixes}
+        gaps = sum(rt.tracker.stats("fix", p).gaps for p in pubs)
+        status = book.done.get(label)
+        per_matcher[label] = {"fixes_received": len(fixes), "message_gaps": int(gaps),
+                              "fixes_published": int(status.detail.get("fixes", -1)) if status else None,
+                              "matcher_status": status.state if status else "missing",
+                              "sensor_gaps_seen_by_matcher": int(status.gaps) if status else None,
+                              "dropped_malformed_by_matcher": int(status.dropped_malformed) if status else None,
+                              **latency_ms(fixes)}
+    eos = book.eos.detail if book.eos is not None else {}
+    return {"wall_s": round(wall_s, 3), "end_of_stream": dict(eos), "streams": streams, "matchers": per_matcher,
+            "evaluator": rt.counters}
+
+
+def write_run(out: Path, info: RunInfo, world, samples, book: FixBook, labels: list[str], bus: dict) -> dict:
+    """Score every matcher, write results.json, tracks, report and plot into ``out``; return the results."""
+    from gravnav.experiment.plan import Experiment, ExperimentRun
+    from gravnav.experiment.report import write_report
+    from gravnav.experiment.results import build_results, write_results
+    from gravnav.experiment.runner import Case, assemble_task
+
+    config = world.config
+    cases, runs, truths = [], [], []
+    for label in labels:
+        fixes = book.fixes.get(label, [])
+        if not fixes:
+            continue
+        run = matcher_run(label, fixes)
+        runs.append(run)
+        nan = np.full(2, np.nan)  # a fix whose truth sample was lost is scored as missing
+        truths.append(np.array([book.truth.get(f.t_ns, nan) for f in sorted(fixes, key=lambda f: f.k)]))
+        status = book.done.get(label)
+        name = str(status.detail.get("name", label)) if status else label
+        cases.append(Case(label, name, dict(config.experiment.matcher_options.get(label, {}))))
+    task = assemble_task(world, samples, runs, truths)
+    exp = Experiment(name=info.scenario, description=config.description,
+                     reference="scenarios" if config.name in ("strong", "flat", "striped") else "simulation",
+                     runs=(ExperimentRun(config, tuple(cases)),))
+    results = build_results(exp, [task], seeds=[info.seed], run_id=info.run_id)
+    results["source"] = "bench"
+    results["bus"] = bus
+    for label, row in results["matchers"].items():
+        row["message_gaps"] = bus["matchers"][label]["message_gaps"]
+    write_results(out, results, [task])
+    write_report(out, results)
+    try:
+        from gravnav.plots import plot_run
+
+        plot_run(out, results)
+    except ImportError:  # matplotlib is an optional extra
+        pass
+    return results
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="gravnav serve evaluator", description=__doc__.splitlines()[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="example:\n  gravnav serve evaluator --run demo --out runs/demo --mode client --connect tcp/127.0.0.1:7447")
+    p.add_argument("--run", required=True, help="run id")
+    p.add_argument("--out", required=True, help="run folder for results.json, report.md, tracks")
+    p.add_argument("--matchers", default=None,
+                   help="comma-separated labels to wait for (default: those of the run description)")
+    p.add_argument("--finish-timeout", type=float, default=30.0,
+                   help="after end_of_stream, write the results at the latest this long after the last fix [s]")
+    p.add_argument("--timeout", type=float, default=60.0, help="wait this long for the run description [s]")
+    p.add_argument("--id", dest="instance", default=None)
+    p.add_argument("--log-level", default="INFO")
+    add_zenoh_args(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from gravnav.scenario.world import build_world
+    from services.run_context import fetch_run_info, scenario_from_run_info
+
+    args = build_parser().parse_args(argv)
+    setup_logging(args.log_level.upper())
+    log = logging.getLogger("gravnav.services.evaluator")
+    out = Path(args.out)
+    with ServiceRuntime("evaluator", config=zenoh_config_from_args(args), instance=args.instance, run_id=args.run,
+                        logger=log, announce=False) as rt:
+        info = fetch_run_info(rt.session, args.run, timeout_s=args.timeout)
+        labels = [m for m in args.matchers.split(",") if m] if args.matchers else list(info.matchers)
+        world = build_world(scenario_from_run_info(info), info.seed)
+        samples = world.matching_samples()
+        book = FixBook()
+        metrics_pub = rt.publisher(keys.metrics(args.run))
+        status_pub = rt.publisher(keys.status(args.run, "evaluator"))
+        activity = {"t": time.monotonic(), "first_ns": None}
+
+        def publish_metrics(fix: Fix) -> None:
+            err, rmse, n = book.score(fix)
+            metrics_pub.put(rt.stamper.make(Metrics, matcher=fix.matcher, k=fix.k, error_m=err, rmse_m=rmse, n=n))
+
+        def on_truth(msg: Truth) -> None:
+            for f in book.add_truth(msg):
+                publish_metrics(f)
+
+        def on_fix(msg: Fix) -> None:
+            activity["t"] = time.monotonic()
+            if book.add_fix(msg):
+                publish_metrics(msg)
+
+        def on_status(msg: ServiceStatus) -> None:
+            label = str(msg.detail.get("label", ""))
+            if msg.service == "matcher" and msg.state in ("done", "error") and label:
+                with book.lock:
+                    book.done[label] = msg
+
+        def on_control(msg: Control) -> None:
+            if msg.command == "end_of_stream":
+                book.eos = msg
+            elif msg.command in ("shutdown", "stop"):
+                rt.request_stop()
+
+        rt.subscribe(keys.truth(args.run), on_truth, expected=Truth)
+        rt.subscribe(keys.fix_all(args.run), on_fix, expected=Fix)
+        rt.subscribe(keys.status(args.run, "matcher"), on_status, expected=ServiceStatus)
+        rt.subscribe(keys.control(args.run), on_control, expected=Control)
+        rt.announce()
+        t_start = time.monotonic()
+        log_event(log, "ready", run=args.run, matchers=",".join(labels), samples=len(samples))
+
+        def complete() -> bool:
+            with book.lock:
+                for label in labels:
+                    st = book.done.get(label)
+                    if st is None or len(book.fixes.get(label, [])) < int(st.detail.get("fixes", 0)):
+                        return False
+                return book.eos is not None
+
+        while not rt.stop_requested.is_set():
+            if complete():
+                break
+            if book.eos is not None and time.monotonic() - activity["t"] > args.finish_timeout:
+                log_event(log, "finish_timeout", logging.WARNING, waited_s=args.finish_timeout,
+                          missing=",".join(l for l in labels if l not in book.done))
+                break
+            rt.stop_requested.wait(0.05)
+        if rt.stop_requested.is_set() and not complete():
+            log_event(log, "stopped_before_complete", logging.WARNING)
+            return 0
+        bus = bus_section(rt, book, labels, time.monotonic() - t_start)
+        results = write_run(out, info, world, samples, book, labels, bus)
+        status_pub.put(rt.status_message("done", {"results": str(out / "results.json"),
+                                                  "matchers": len(results["matchers"])}))
+        log_event(log, "results_written", path=str(out / "results.json"))
+        rt.wait_stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,421 @@
+"""The one-host launcher behind ``gravnav bench`` and ``gravnav replay``.
+
+It starts every service of a run as a child process (``python -m services.NAME``),
+each a zenoh client of one router on the loopback, waits until each has declared
+its liveliness token (a service announces only once ready: map loaded, world
+built, subscribers declared), sends ``start``, shows the matchers' progress, waits
+for the evaluator's ``done``, sends ``shutdown`` (the recorder closes its MCAP),
+then stops every child with SIGTERM (SIGKILL after a grace period) and returns
+the results. Children's logs go to ``OUT/logs/<name>.log``.
+
+The flow and key expressions are those of ARCHITECTURE.md ("Flow of one bench
+run") and ``services/run_context.py``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from messages import keys
+from messages.types import Control, Metrics, ServiceStatus
+from services.common import ServiceRuntime, alive_services, log_event, zenoh_config
+
+_log = logging.getLogger("gravnav.services.launcher")
+
+#: Services every run needs besides its matchers.
+CORE_SERVICES = ("map", "evaluator", "recorder")
+
+
+class BenchError(RuntimeError):
+    """A bench run could not start or finish (the message says which service and why)."""
+
+
+def free_loopback_port() -> int:
+    """A TCP port free on 127.0.0.1 right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_tcp(host: str, port: int, timeout_s: float) -> bool:
+    """Wait until ``host:port`` accepts TCP connections (True) or ``timeout_s`` [s] passes."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection((host, port), timeout=0.5):
+                return True
+        except OSError:
+            time.sleep(0.05)
+    return False
+
+
+@dataclass
+class Child:
+    """One child process of the bench."""
+
+    name: str
+    service: str
+    argv: list[str]
+    log_path: Path
+    proc: subprocess.Popen | None = None
+
+    def tail(self, n: int = 15) -> str:
+        try:
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-n:])
+        except OSError:
+            return ""
+
+
+@dataclass
+class BenchPlan:
+    """What one bench run starts.
+
+    Parameters
+    ----------
+    run_id : str
+        Run id (key chunk).
+    out : Path
+        Run folder.
+    source : list of str
+        Argument list of the source service after ``-m`` (simulator or replayer).
+    map_args : list of str
+        Arguments of the map service.
+    labels : list of str
+        Matcher labels (one built-in matcher process each).
+    external : dict
+        Label -> command template of a matcher started from an external command;
+        ``{connect}``, ``{run}``, ``{label}`` and ``{python}`` are substituted.
+    router : str or None
+        Endpoint of an existing router; None starts one on a free loopback port.
+    """
+
+    run_id: str
+    out: Path
+    source: list[str]
+    map_args: list[str]
+    labels: list[str]
+    external: dict[str, str] = field(default_factory=dict)
+    router: str | None = None
+    timeout_s: float = 900.0
+    log_level: str = "INFO"
+
+
+class Bench:
+    """Runs a :class:`BenchPlan`: start, supervise and stop the children."""
+
+    def __init__(self, plan: BenchPlan, *, live=None):
+        self.plan = plan
+        self.children: list[Child] = []
+        self.live = live
+        self.endpoint = plan.router
+        self.progress: dict[str, int] = {label: 0 for label in self.all_labels}
+        self.rmse: dict[str, float] = {}
+        self.evaluator_done = threading.Event()
+        self.recorder_done = threading.Event()
+        self.statuses: dict[str, ServiceStatus] = {}
+
+    @property
+    def all_labels(self) -> list[str]:
+        return list(self.plan.labels) + list(self.plan.external)
+
+    # -- children
+    def spawn(self, name: str, service: str, argv: list[str]) -> Child:
+        logs = self.plan.out / "logs"
+        logs.mkdir(parents=True, exist_ok=True)
+        child = Child(name, service, argv, logs / f"{name}.log")
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        with open(child.log_path, "wb") as fh:
+            child.proc = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+                                          start_new_session=True)
+        self.children.append(child)
+        log_event(_log, "spawned", name=name, pid=child.proc.pid)
+        return child
+
+    def _module(self, module: str, args: list[str]) -> list[str]:
+        return [sys.executable, "-m", module, *args, "--log-level", self.plan.log_level]
+
+    def zenoh_args(self) -> list[str]:
+        return ["--mode", "client", "--connect", self.endpoint]
+
+    def check_children(self, *, during: str) -> None:
+        """Raise :class:`BenchError` if a child exited with an error."""
+        for c in self.children:
+            rc = c.proc.poll() if c.proc else None
+            if rc is not None and rc != 0:
+                raise BenchError(f"{c.name} exited with code {rc} while {during}; last log lines "
+                                 f"({c.log_path}):\n{c.tail()}")
+
+    def start(self) -> None:
+        p = self.plan
+        if self.endpoint is None:
+            port = free_loopback_port()
+            self.endpoint = f"tcp/127.0.0.1:{port}"
+            self.spawn("router", "router", self._module("services.router", ["--listen", self.endpoint]))
+            if not wait_tcp("127.0.0.1", port, 15.0):
+                self.check_children(during="starting the router")
+                raise BenchError(f"the router did not listen on {self.endpoint} within 15 s")
+        z = self.zenoh_args()
+        run = ["--run", p.run_id]
+        self.spawn("map", "map", self._module("services.map", [*p.map_args, *z]))
+        self.spawn(p.source[0].rsplit(".", 1)[-1], p.source[0].rsplit(".", 1)[-1], self._module(p.source[0], [*run, *p.source[1:], *z]))
+        self.spawn("evaluator", "evaluator", self._module("services.evaluator", [*run, "--out", str(p.out),
+                                                                               "--matchers", ",".join(self.all_labels), *z]))
+        self.spawn("recorder", "recorder", self._module("services.recorder", [*run, "--out", str(p.out / "session.mcap"), *z]))
+        for label in p.labels:
+            self.spawn(f"matcher-{label}", "matcher", self._module("services.matcher", [*run, "--matcher", label, *z]))
+        for label, template in p.external.items():
+            cmd = template.format(connect=self.endpoint, run=p.run_id, label=label, python=sys.executable)
+            self.spawn(f"matcher-{label}", "matcher", ["/bin/sh", "-c", cmd])
+
+    def wait_ready(self, rt: ServiceRuntime, timeout_s: float) -> float:
+        """Wait for every child's liveliness token; return the time it took [s]."""
+        t0 = time.monotonic()
+        source = self.plan.source[0].rsplit(".", 1)[-1]
+        wanted = {*CORE_SERVICES, source}
+        while True:
+            self.check_children(during="starting")
+            alive = alive_services(rt.session, timeout_s=1.0)
+            matcher_ids = alive.get("matcher", set())
+            missing_labels = [l for l in self.all_labels if not any(i.rsplit("-", 2)[0] == l for i in matcher_ids)]
+            missing = sorted(wanted - set(alive)) + [f"matcher {l}" for l in missing_labels]
+            if not missing:
+                return time.monotonic() - t0
+            if time.monotonic() - t0 > timeout_s:
+                raise BenchError(f"not ready after {timeout_s:.0f} s: {', '.join(missing)} (logs in {self.plan.out / 'logs'})")
+            time.sleep(0.1)
+
+    def stop(self, grace_s: float = 10.0) -> dict[str, int | None]:
+        """SIGTERM every child still running (the router last), SIGKILL after ``grace_s`` [s]; exit codes."""
+        others = [c for c in self.children if c.service != "router"]
+        routers = [c for c in self.children if c.service == "router"]
+        for group in (others, routers):
+            for c in group:
+                if c.proc and c.proc.poll() is None:
+                    c.proc.send_signal(signal.SIGTERM)
+            deadline = time.monotonic() + grace_s
+            for c in group:
+                if not c.proc:
+                    continue
+                try:
+                    c.proc.wait(max(0.1, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    log_event(_log, "kill", logging.WARNING, name=c.name)
+                    os.killpg(c.proc.pid, signal.SIGKILL)
+                    c.proc.wait(5)
+        return {c.name: (c.proc.returncode if c.proc else None) for c in self.children}
+
+    # -- the run
+    def run(self) -> dict:
+        """Start, run and stop the bench; return the results dict (results.json plus launcher facts)."""
+        p = self.plan
+        p.out.mkdir(parents=True, exist_ok=True)
+        t0 = time.monotonic()
+        exit_codes: dict = {}
+        ready_s = stream_s = float("nan")
+        try:
+            self.start()
+            conf = zenoh_config("client", connect=[self.endpoint])
+            with ServiceRuntime("launcher", config=conf, run_id=p.run_id, logger=_log) as rt:
+                ready_s = self.wait_ready(rt, timeout_s=120.0)
+                rt.subscribe(keys.metrics(p.run_id), self._on_metrics, expected=Metrics)
+                rt.subscribe(keys.status_all(p.run_id), self._on_status, expected=ServiceStatus)
+                control = rt.publisher(keys.control(p.run_id))
+                if not control.wait_for_subscribers(10.0):
+                    raise BenchError("no service subscribed to the control key")
+                t_stream = time.monotonic()
+                control.put(rt.stamper.make(Control, command="start", detail={}))
+                log_event(_log, "started", run=p.run_id, ready_s=f"{ready_s:.2f}")
+                while not self.evaluator_done.wait(0.25):
+                    if rt.stop_requested.is_set():
+                        raise KeyboardInterrupt
+                    self.check_children(during="running")
+                    if self.live:
+                        self.live(self)
+                    if time.monotonic() - t_stream > p.timeout_s:
+                        raise BenchError(f"the run did not finish within {p.timeout_s:.0f} s (logs in {p.out / 'logs'})")
+                stream_s = time.monotonic() - t_stream
+                if self.live:
+                    self.live(self, final=True)
+                control.put(rt.stamper.make(Control, command="shutdown", detail={}))
+                self.recorder_done.wait(20.0)
+        finally:
+            exit_codes = self.stop()
+        path = p.out / "results.json"
+        if not path.exists():
+            raise BenchError(f"the evaluator wrote no {path}")
+        results = json.loads(path.read_text())
+        rec = self.statuses.get("recorder")
+        results["bench"] = {
+            "wall_s": round(time.monotonic() - t0, 2),
+            "ready_s": round(ready_s, 2),
+            "stream_s": round(stream_s, 2),
+            "router": self.endpoint,
+            "session_mcap": str(p.out / "session.mcap"),
+            "recorder": dict(rec.detail) if rec else None,
+            "exit_codes": exit_codes,
+        }
+        path.write_text(json.dumps(results, indent=2) + "\n")
+        return results
+
+    def _on_metrics(self, msg: Metrics) -> None:
+        self.progress[msg.matcher] = max(self.progress.get(msg.matcher, 0), msg.k + 1)
+        self.rmse[msg.matcher] = msg.rmse_m
+
+    def _on_status(self, msg: ServiceStatus) -> None:
+        self.statuses[msg.service] = msg
+        if msg.service == "evaluator" and msg.state in ("done", "error"):
+            self.evaluator_done.set()
+        if msg.service == "recorder" and msg.state in ("done", "error"):
+            self.recorder_done.set()
+
+
+class LiveTable:
+    """Progress of every matcher, redrawn in place on a TTY (silent otherwise)."""
+
+    def __init__(self, expected: int, stream=None):
+        self.expected = max(1, expected)
+        self.stream = stream or sys.stderr
+        self.enabled = self.stream.isatty()
+        self._lines = 0
+
+    def __call__(self, bench: Bench, final: bool = False) -> None:
+        if not self.enabled:
+            return
+        rows = []
+        for label in bench.all_labels:
+            n = bench.progress.get(label, 0)
+            bar = "#" * int(20 * min(n, self.expected) / self.expected)
+            rmse = bench.rmse.get(label)
+            rows.append(f"  {label:24s} [{bar:20s}] {n:5d}/{self.expected}" + (f"  rmse {rmse:7.0f} m" if rmse else ""))
+        if self._lines:
+            self.stream.write(f"\x1b[{self._lines}F")
+        self.stream.write("\n".join(r + "\x1b[K" for r in rows) + "\n")
+        self.stream.flush()
+        self._lines = len(rows)
+
+
+#: The matchers of the default bench (issue: ``make bench``).
+DEFAULT_BENCH_MATCHERS = ("ins", "tercom", "iccp", "sitan", "pf", "pc-mapf-gm")
+
+
+def simulated_plan(preset: str, *, out: Path, seed: int = 0, matchers: list[str] | None = None,
+                   overrides: list[str] | None = None, realtime: float = 0.0, external: dict[str, str] | None = None,
+                   router: str | None = None, run_id: str | None = None, timeout_s: float = 900.0,
+                   log_level: str = "INFO") -> BenchPlan:
+    """The plan of a simulated bench run of scenario ``preset`` with ``seed``.
+
+    The scenario is resolved here first, so a bad preset or override fails before
+    any process starts, with the field named.
+    """
+    from gravnav.experiment.results import new_run_id
+    from gravnav.matchers.registry import available
+    from gravnav.scenario.config import load_scenario
+    from services.scenario_args import overrides_from
+
+    load_scenario(preset, overrides_from(overrides))
+    labels = list(matchers) if matchers else list(DEFAULT_BENCH_MATCHERS)
+    unknown = [m for m in labels if m not in available()]
+    if unknown:
+        raise BenchError(f"--matchers: unknown matcher(s) {', '.join(unknown)}; available: {', '.join(available())}")
+    run_id = keys.check_chunk(run_id or new_run_id(), "run id")
+    sets = [a for item in overrides or [] for a in ("--set", item)]
+    source = ["services.simulator", "--preset", preset, *sets, "--seed", str(seed), "--matchers",
+              ",".join(labels + list(external or {})), "--realtime", str(realtime)]
+    return BenchPlan(run_id=run_id, out=Path(out), source=source, map_args=["--from-run", run_id], labels=labels,
+                     external=dict(external or {}), router=router, timeout_s=timeout_s, log_level=log_level)
+
+
+def expected_samples(plan: BenchPlan) -> int:
+    """Matching samples the run will have (for the progress display)."""
+    from gravnav.scenario.config import load_scenario
+    from services.scenario_args import overrides_from
+
+    if plan.source[0] != "services.simulator":
+        return 0
+    args = plan.source[1:]
+    preset = args[args.index("--preset") + 1]
+    sets = [args[i + 1] for i, a in enumerate(args) if a == "--set"]
+    cfg = load_scenario(preset, overrides_from(sets))
+    return int(cfg.trajectory.duration_h * 3600.0 / cfg.sampling.match_interval_s) + 1
+
+
+def recorded_run_info(mcap_path: Path):
+    """The :class:`~messages.types.RunInfo` recorded in a session MCAP (BenchError if none)."""
+    from messages.codec import decode
+    from messages.types import RunInfo
+    from services.mcap_io import iter_session
+
+    if not Path(mcap_path).is_file():
+        raise BenchError(f"no such recording: {mcap_path}")
+    for _topic, kind, _t, payload in iter_session(mcap_path):
+        if kind == "run_info":
+            return decode(payload, RunInfo)
+    raise BenchError(f"{mcap_path}: no run_info message recorded (not a gravnav session?)")
+
+
+def replay_plan(mcap_path: Path, *, out: Path, matchers: list[str] | None = None, realtime: float = 0.0,
+                run_id: str | None = None, timeout_s: float = 900.0, log_level: str = "INFO") -> BenchPlan:
+    """The plan of re-running the recorded matchers (or ``matchers``) on a recorded sensor stream."""
+    from gravnav.experiment.results import new_run_id
+    from gravnav.matchers.registry import available
+
+    info = recorded_run_info(mcap_path)
+    labels = list(matchers) if matchers else [m for m in info.matchers if m in available()]
+    if not labels:
+        raise BenchError(f"{mcap_path}: none of the recorded matchers {list(info.matchers)} is registered here")
+    run_id = keys.check_chunk(run_id or new_run_id(), "run id")
+    source = ["services.replayer", "--mcap", str(mcap_path), "--realtime", str(realtime)]
+    return BenchPlan(run_id=run_id, out=Path(out), source=source, map_args=["--from-run", run_id], labels=labels,
+                     timeout_s=timeout_s, log_level=log_level)
+
+
+def recorded_fixes(mcap_path: Path) -> dict[str, list]:
+    """Every recorded :class:`~messages.types.Fix`, by matcher label, in recorded order."""
+    from messages.codec import decode
+    from messages.types import Fix
+    from services.mcap_io import iter_session
+
+    out: dict[str, list] = {}
+    for topic, kind, _t, payload in iter_session(mcap_path):
+        if kind == "fix":
+            msg = decode(payload, Fix)
+            out.setdefault(msg.matcher, []).append(msg)
+    return out
+
+
+def _same_fix(a, b) -> bool:
+    import numpy as np
+
+    cov_same = (a.covariance is None and b.covariance is None) or (
+        a.covariance is not None and b.covariance is not None and np.array_equal(a.covariance, b.covariance, equal_nan=True))
+    return (a.k == b.k and a.t_ns == b.t_ns and a.matched == b.matched and cov_same
+            and np.array_equal(a.position, b.position, equal_nan=True))
+
+
+def compare_with_recording(original: Path, replayed: Path, labels: list[str]) -> dict:
+    """Fix-by-fix comparison (k, t_ns, position, covariance, matched: bit for bit) of two sessions."""
+    old, new = recorded_fixes(original), recorded_fixes(replayed)
+    rows = {}
+    for label in labels:
+        a = sorted(old.get(label, []), key=lambda f: f.k)
+        b = sorted(new.get(label, []), key=lambda f: f.k)
+        diff = ""
+        if len(a) != len(b):
+            diff = f"{len(a)} recorded fixes, {len(b)} replayed"
+        else:
+            for fa, fb in zip(a, b):
+                if not _same_fix(fa, fb):
+                    diff = f"fix k={fa.k}: recorded {fa.position.tolist()} replayed {fb.position.tolist()}"
+                    break
+        rows[label] = {"fixes": len(b), "identical": not diff and len(a) > 0, "first_difference": diff or ("no fixes" if not a else "")}
+    return {"identical": all(r["identical"] for r in rows.values()), "matchers": rows}

@@ -1,0 +1,247 @@
+"""The matcher service: one registered matcher (or plugin) on the live sensor stream.
+
+The service asks the run's source for the run description
+(``services.run_context.fetch_run_info``), fetches the reference map with every
+scale and its suitability from the map service (``services.map_client``), builds
+the matcher exactly as the offline runner does (``make_matcher(name, maps,
+matcher_rng(seed, label), options)``) and forms matching samples with the same
+streaming sampler (``gravnav.scenario.world.matching_sampler_for``), so its fixes
+are bit-identical to ``gravnav experiment`` for the same stream.
+
+Raw epochs are rebuilt by pairing ``ins`` and ``gravity`` messages with the same
+``t_ns``. Each stream arrives in order, so pairs complete in time order; an INS
+epoch whose gravity sample never came (a gap) is processed with a missing reading
+(NaN) as soon as a later pair completes, and a gravity sample without its INS is
+dropped (both counted). Messages are handed from zenoh's callback threads to the
+main thread through a bounded queue that blocks when full: a slow matcher pushes
+back on the publisher (reliable, congestion control BLOCK) and nothing is lost.
+
+Each fix goes to ``gravnav/<run>/fix/<label>`` with the matcher's position,
+covariance and diagnostics, the compute time of the step, and in its diagnostics
+``bus.gravity_stamp_ns`` (publication stamp of the newest gravity sample in it) for
+end-to-end latency. After ``end_of_stream`` and the last epoch the service
+publishes a ``done`` status with ``detail["fixes"]``.
+
+Command line::
+
+    python -m services.matcher --run RUN --matcher pc-mapf-gm --mode client --connect tcp/127.0.0.1:7447
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import queue
+import sys
+import time
+
+import numpy as np
+
+from messages import keys
+from messages.types import Control, Fix, GravitySample, InsSolution
+from services.common import ServiceRuntime, add_zenoh_args, log_event, new_instance_id, setup_logging, zenoh_config_from_args
+
+#: Queue between the zenoh callbacks and the matcher loop [messages].
+QUEUE_SIZE = 4096
+#: After end_of_stream, give up waiting for missing epochs after this idle time [s].
+EOS_IDLE_TIMEOUT_S = 5.0
+
+
+def scalar_diagnostics(diag: dict) -> dict:
+    """The flat scalar part of a matcher's diagnostics (bool, int, float, str), numpy scalars unwrapped."""
+    out = {}
+    for k, v in diag.items():
+        if isinstance(v, np.generic):
+            v = v.item()
+        if isinstance(v, (bool, int, float, str)):
+            out[str(k)] = v
+    return out
+
+
+class EpochPairer:
+    """Pairs INS and gravity messages by ``t_ns`` into raw epochs, in time order.
+
+    ``add_ins`` / ``add_gravity`` return the list of ``(ins, gravity or None)``
+    pairs now complete, oldest first. An INS epoch older than a completed pair has
+    lost its gravity sample and is released with ``None``; a gravity sample older
+    than a completed pair has lost its INS and is dropped.
+    """
+
+    def __init__(self):
+        self._ins: dict[int, InsSolution] = {}
+        self._grav: dict[int, GravitySample] = {}
+        self.missing_gravity = 0
+        self.orphan_gravity = 0
+        self._last_t: int | None = None
+
+    def _release(self, t_ns: int) -> list:
+        out = []
+        for t in sorted(k for k in self._ins if k < t_ns):
+            out.append((self._ins.pop(t), None))
+            self.missing_gravity += 1
+        for t in [k for k in self._grav if k < t_ns]:
+            del self._grav[t]
+            self.orphan_gravity += 1
+        out.append((self._ins.pop(t_ns), self._grav.pop(t_ns)))
+        self._last_t = t_ns
+        return out
+
+    def _stale(self, t_ns: int) -> bool:
+        return self._last_t is not None and t_ns <= self._last_t
+
+    def add_ins(self, msg: InsSolution) -> list:
+        if self._stale(msg.t_ns):
+            return []
+        self._ins[msg.t_ns] = msg
+        return self._release(msg.t_ns) if msg.t_ns in self._grav else []
+
+    def add_gravity(self, msg: GravitySample) -> list:
+        if self._stale(msg.t_ns):
+            self.orphan_gravity += 1
+            return []
+        self._grav[msg.t_ns] = msg
+        return self._release(msg.t_ns) if msg.t_ns in self._ins else []
+
+    def flush(self) -> list:
+        """Release every pending INS epoch (gravity missing), oldest first."""
+        out = [(self._ins.pop(t), self._grav.pop(t, None)) for t in sorted(self._ins)]
+        self.missing_gravity += sum(1 for _, g in out if g is None)
+        self.orphan_gravity += len(self._grav)
+        self._grav.clear()
+        return out
+
+
+def raw_epoch(ins: InsSolution, grav: GravitySample | None):
+    """The library's :class:`~gravnav.sampling.RawEpoch` of a paired INS and gravity message."""
+    from gravnav.sampling import RawEpoch
+
+    return RawEpoch(t=ins.t_ns / 1e9, p_ins=ins.position, v_ins=ins.velocity, P_ins=ins.covariance,
+                    z=float(grav.anomaly_mgal) if grav is not None else float("nan"))
+
+
+def fix_message(stamper, label: str, fix, compute_ms: float, gravity_stamp_ns: int | None) -> Fix:
+    """The bus :class:`~messages.types.Fix` of a library fix."""
+    diag = scalar_diagnostics(fix.diagnostics)
+    if gravity_stamp_ns is not None:
+        diag["bus.gravity_stamp_ns"] = int(gravity_stamp_ns)
+    return stamper.make(
+        Fix,
+        matcher=label,
+        k=int(fix.k),
+        t_ns=int(round(fix.t * 1e9)),
+        position=fix.position,
+        covariance=fix.covariance,
+        matched=bool(fix.matched),
+        diagnostics=diag,
+        compute_ms=max(0.0, float(compute_ms)),
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="gravnav serve matcher", description=__doc__.splitlines()[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="example:\n  gravnav serve matcher --run demo --matcher pc-mapf-gm --connect tcp/127.0.0.1:7447 --mode client")
+    p.add_argument("--run", required=True, help="run id")
+    p.add_argument("--matcher", required=True, help="label of this matcher (its fix key); also the registry name unless --name")
+    p.add_argument("--name", default=None, help="registry name (default: the label)")
+    p.add_argument("--options", default=None,
+                   help="matcher config overrides as JSON (default: the scenario's [experiment.matcher_options] for the label)")
+    p.add_argument("--timeout", type=float, default=60.0, help="wait this long for the run description and the map [s]")
+    p.add_argument("--id", dest="instance", default=None, help="instance id (default <label>-<pid>-<hex>)")
+    p.add_argument("--log-level", default="INFO")
+    add_zenoh_args(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from gravnav.matchers.registry import make_matcher
+    from gravnav.scenario.world import matcher_rng, matching_sampler_for
+    from services.map_client import fetch_multiscale_map
+    from services.run_context import EOS_EPOCHS, fetch_run_info, map_name_for, scenario_from_run_info
+
+    args = build_parser().parse_args(argv)
+    setup_logging(args.log_level.upper())
+    log = logging.getLogger("gravnav.services.matcher")
+    label = keys.check_chunk(args.matcher, "--matcher")
+    name = args.name or label
+    try:
+        options_arg = json.loads(args.options) if args.options else None
+    except json.JSONDecodeError as exc:
+        print(f"gravnav serve matcher: error: --options is not JSON: {exc}", file=sys.stderr)
+        return 2
+    instance = args.instance or new_instance_id(label)
+    with ServiceRuntime("matcher", config=zenoh_config_from_args(args), instance=instance, run_id=args.run, logger=log,
+                        announce=False) as rt:
+        info = fetch_run_info(rt.session, args.run, timeout_s=args.timeout)
+        config = scenario_from_run_info(info)
+        options = options_arg if options_arg is not None else dict(config.experiment.matcher_options.get(label, {}))
+        maps = fetch_multiscale_map(rt.session, map_name_for(config.map), timeout_s=args.timeout)
+        matcher = make_matcher(name, maps, matcher_rng(info.seed, label), options)
+        sampler = matching_sampler_for(config, maps)
+        fix_pub = rt.publisher(keys.fix(args.run, label))
+        status_pub = rt.publisher(keys.status(args.run, "matcher"))
+
+        inbox: queue.Queue = queue.Queue(maxsize=QUEUE_SIZE)
+        rt.subscribe(keys.sensor_ins(args.run), inbox.put, expected=InsSolution)
+        rt.subscribe(keys.sensor_gravity(args.run), inbox.put, expected=GravitySample)
+        rt.subscribe(keys.control(args.run), inbox.put, expected=Control)
+        rt.announce()
+        log_event(log, "ready", matcher=label, name=name, map=maps.finest.name, seed=info.seed)
+
+        pairer = EpochPairer()
+        epochs = n_fixes = 0
+        eos_epochs: int | None = None
+        last_activity = time.monotonic()
+        done = False
+
+        def process(pairs) -> None:
+            nonlocal epochs, n_fixes
+            for ins, grav in pairs:
+                epochs += 1
+                sample = sampler.push(raw_epoch(ins, grav))
+                if grav is not None:
+                    process.grav_stamp = grav.stamp_ns
+                if sample is None:
+                    continue
+                t0 = time.perf_counter()
+                fix = matcher.reset(sample) if sample.k == 0 else matcher.step(sample)
+                ms = (time.perf_counter() - t0) * 1e3
+                fix_pub.put(fix_message(rt.stamper, label, fix, ms, process.grav_stamp))
+                n_fixes += 1
+
+        process.grav_stamp = None
+
+        def finish(state: str = "done") -> None:
+            detail = {"fixes": n_fixes, "epochs": epochs, "label": label, "name": name, "missing_gravity": pairer.missing_gravity,
+                      "orphan_gravity": pairer.orphan_gravity}
+            status_pub.put(rt.status_message(state, detail))
+            log_event(log, "stream_done", **detail, **rt.counters)
+
+        while not rt.stop_requested.is_set():
+            try:
+                msg = inbox.get(timeout=0.2)
+            except queue.Empty:
+                if eos_epochs is not None and not done and time.monotonic() - last_activity > EOS_IDLE_TIMEOUT_S:
+                    process(pairer.flush())
+                    finish()
+                    done = True
+                continue
+            last_activity = time.monotonic()
+            if isinstance(msg, InsSolution):
+                process(pairer.add_ins(msg))
+            elif isinstance(msg, GravitySample):
+                process(pairer.add_gravity(msg))
+            elif isinstance(msg, Control):
+                if msg.command == "end_of_stream":
+                    eos_epochs = int(msg.detail.get(EOS_EPOCHS, 0))
+                elif msg.command in ("shutdown", "stop"):
+                    break
+            if eos_epochs is not None and not done and epochs >= eos_epochs:
+                finish()
+                done = True
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
