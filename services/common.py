@@ -363,6 +363,11 @@ class ServiceRuntime:
         with self._lock:
             self._counts[name] += n
 
+    def count(self, name: str, n: int = 1) -> None:
+        """Add ``n`` to counter ``name`` (a new name starts at 0); counters appear in the status."""
+        with self._lock:
+            self._counts[name] = self._counts.get(name, 0) + n
+
     @property
     def counters(self) -> dict[str, int]:
         """Snapshot: received, published, dropped_malformed, gaps, handler_errors."""

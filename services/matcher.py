@@ -43,7 +43,7 @@ from messages.types import Control, Fix, GravitySample, InsSolution
 from services.common import ServiceRuntime, add_zenoh_args, log_event, new_instance_id, setup_logging, zenoh_config_from_args
 
 #: Queue between the zenoh callbacks and the matcher loop [messages].
-QUEUE_SIZE = 4096
+QUEUE_SIZE = 256
 #: After end_of_stream, give up waiting for missing epochs after this idle time [s].
 EOS_IDLE_TIMEOUT_S = 5.0
 

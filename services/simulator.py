@@ -66,7 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     from gravnav.scenario.world import build_world
     from services.run_context import make_run_info, serve_run_info
-    from services.stream_source import publish_stream, wait_for_start
+    from services.stream_source import declare_stream_publishers, publish_stream, wait_for_start
 
     args = build_parser().parse_args(argv)
     setup_logging(args.log_level.upper())
@@ -79,17 +79,16 @@ def main(argv: list[str] | None = None) -> int:
     matchers = [m for m in args.matchers.split(",") if m]
     with ServiceRuntime("simulator", config=zenoh_config_from_args(args), instance=args.instance, run_id=args.run,
                         logger=log, announce=False) as rt:
+        pubs = declare_stream_publishers(rt, args.run)
         info = make_run_info(rt.stamper, config, args.seed, matchers)
         serve_run_info(rt, args.run, info)  # answered at once: map, matchers and evaluator start in parallel
         world = build_world(config, args.seed)
         log_event(log, "world_built", scenario=config.name, seed=args.seed, epochs=len(world.ins.t))
         if args.autostart:
             rt.announce()
-        else:
-            started = wait_for_start(rt, args.run, announce=True)
-            if not started:
-                return 0
-        publish_stream(rt, args.run, info, world_epochs(world), realtime=args.realtime, log=log)
+        elif not wait_for_start(rt, args.run):
+            return 0
+        publish_stream(rt, args.run, info, world_epochs(world), realtime=args.realtime, log=log, publishers=pubs)
         rt.wait_stop()
     return 0
 

@@ -1,0 +1,98 @@
+"""The distributed bench on the loopback: streaming equals offline, replay equals record.
+
+One short bench run (the ``strong`` scenario cut to 1.5 h, every built-in
+baseline and the paper's filter, one process each, real zenoh sessions through a
+router on 127.0.0.1 with multicast scouting off) is shared by the tests of this
+module; a replay of its recording runs once more through the whole bus.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from gravnav.experiment.plan import load_experiment
+from gravnav.experiment.runner import run_task
+from services.launcher import Bench, BenchError, compare_with_recording, replay_plan, simulated_plan
+
+PRESET = "strong"
+SETS = ["trajectory.duration_h=1.5"]
+MATCHERS = ["ins", "tercom", "iccp", "sitan", "pf", "pc-mapf-gm"]
+SEED = 3
+
+
+@pytest.fixture(scope="module")
+def bench_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench")
+    plan = simulated_plan(PRESET, out=out, seed=SEED, matchers=MATCHERS, overrides=SETS, timeout_s=300)
+    results = Bench(plan).run()
+    return out, plan, results
+
+
+@pytest.fixture(scope="module")
+def offline_run():
+    exp = load_experiment(PRESET, matchers=MATCHERS, overrides={"trajectory": {"duration_h": 1.5}})
+    run = exp.runs[0]
+    return run_task(run.scenario, SEED, run.cases)
+
+
+def test_bench_writes_the_run_folder(bench_run):
+    out, plan, results = bench_run
+    assert (out / "results.json").is_file() and (out / "report.md").is_file() and (out / "session.mcap").is_file()
+    assert results["schema"] == "gravnav.results/1"
+    assert results["run_id"] == plan.run_id
+    assert results["seeds"] == [SEED]
+    assert set(results["matchers"]) == set(MATCHERS)
+    for label, row in results["matchers"].items():
+        assert row["fixes"] == 91, label
+        assert row["message_gaps"] == 0, label
+        assert np.isfinite(row["rmse_m"]), label
+    # every child stopped cleanly
+    assert all(code == 0 for code in results["bench"]["exit_codes"].values()), results["bench"]["exit_codes"]
+
+
+def test_bench_counts_messages_without_gaps(bench_run):
+    _, _, results = bench_run
+    bus = results["bus"]
+    assert bus["end_of_stream"]["epochs"] == 5401
+    kinds = {s["kind"]: s for s in bus["streams"]}
+    assert kinds["truth"]["received"] == 5401
+    assert sum(s["gaps"] for s in bus["streams"]) == 0
+    for label, m in bus["matchers"].items():
+        assert m["fixes_received"] == m["fixes_published"] == 91
+        assert m["sensor_gaps_seen_by_matcher"] == 0 and m["dropped_malformed_by_matcher"] == 0
+        assert 0.0 < m["latency_ms_median"] <= m["latency_ms_p99"]
+
+
+def test_streaming_equals_offline(bench_run, offline_run):
+    out, _, results = bench_run
+    tracks = np.load(out / "tracks" / f"{PRESET}-seed{SEED}.npz")
+    for label in MATCHERS:
+        np.testing.assert_array_equal(tracks[label], offline_run["tracks"][label], err_msg=label)
+        np.testing.assert_array_equal(tracks[label + ".cov"], offline_run["tracks"][label + ".cov"], err_msg=label)
+        assert results["matchers"][label]["rmse_m"] == pytest.approx(offline_run["rows"][label]["rmse_m"], rel=1e-12)
+    np.testing.assert_array_equal(tracks["truth"], offline_run["tracks"]["truth"])
+    np.testing.assert_array_equal(tracks["pcrlb"], offline_run["tracks"]["pcrlb"])
+
+
+def test_replay_reproduces_the_recorded_fixes(bench_run, tmp_path):
+    out, _, _ = bench_run
+    plan = replay_plan(out / "session.mcap", out=tmp_path / "replay", timeout_s=300)
+    assert plan.labels == MATCHERS
+    results = Bench(plan).run()
+    verdict = compare_with_recording(out / "session.mcap", tmp_path / "replay" / "session.mcap", plan.labels)
+    assert verdict["identical"], verdict
+    assert all(v["fixes"] == 91 for v in verdict["matchers"].values())
+    assert set(results["matchers"]) == set(MATCHERS)
+
+
+def test_replay_of_a_missing_recording_is_a_clear_error(tmp_path):
+    with pytest.raises(BenchError, match="no such recording"):
+        replay_plan(tmp_path / "nope.mcap", out=tmp_path / "x")
+
+
+def test_bench_rejects_an_unknown_matcher(tmp_path):
+    with pytest.raises(BenchError, match="unknown matcher"):
+        simulated_plan(PRESET, out=tmp_path, matchers=["ins", "no-such-matcher"])
