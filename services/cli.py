@@ -159,14 +159,16 @@ def print_bus_summary(results: dict) -> None:
           f"dropped malformed {bus.get('evaluator', {}).get('dropped_malformed', 0)}")
     rec = bench.get("recorder") or {}
     if rec:
-        print(f"recorder: {rec.get('messages', rec.get('written', '?'))} messages written, gaps {rec.get('gaps', '?')}")
+        gaps_rec = sum(v for k, v in rec.items() if k.startswith("gaps_"))
+        print(f"recorder: {rec.get('written', '?')} messages written to {bench.get('session_mcap')}, gaps {gaps_rec}")
     rows = bus.get("matchers", {})
     if rows:
-        print(f"{'matcher':24s} {'fixes':>6s} {'gaps':>5s} {'latency median ms':>18s} {'p99 ms':>8s}")
+        nan = float("nan")
+        print(f"{'matcher':24s} {'fixes':>6s} {'gaps':>5s} {'latency ms (median / p99)':>26s} {'in matcher ms':>16s}")
         for label, r in rows.items():
-            med, p99 = r.get("latency_ms_median"), r.get("latency_ms_p99")
-            print(f"{label:24s} {r['fixes_received']:6d} {r['message_gaps']:5d} "
-                  f"{med if med is not None else float('nan'):18.2f} {p99 if p99 is not None else float('nan'):8.2f}")
+            lat = f"{r.get('latency_ms_median', nan):.1f} / {r.get('latency_ms_p99', nan):.1f}"
+            proc = f"{r.get('processing_ms_median', nan):.2f} / {r.get('processing_ms_p99', nan):.2f}"
+            print(f"{label:24s} {r['fixes_received']:6d} {r['message_gaps']:5d} {lat:>26s} {proc:>16s}")
 
 
 def cmd_bench(args) -> int:

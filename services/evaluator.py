@@ -85,14 +85,23 @@ class FixBook:
 
 
 def latency_ms(fixes: list[Fix]) -> dict:
-    """End-to-end latency gravity sample -> fix [ms]: median and p99 (publication stamps)."""
-    lat = [(f.stamp_ns - int(f.diagnostics["bus.gravity_stamp_ns"])) / 1e6 for f in fixes
-           if "bus.gravity_stamp_ns" in f.diagnostics]
-    if not lat:
-        return {}
-    a = np.array(lat)
-    return {"latency_ms_median": float(np.median(a)), "latency_ms_p99": float(np.percentile(a, 99)),
-            "latency_ms_max": float(a.max())}
+    """Latency of the fixes [ms], median / p99 / max, from the wall-clock stamps the matcher kept.
+
+    ``latency_ms_*``: end to end, publication of the newest gravity sample in the
+    fix to publication of the fix (transport, queueing and the matcher's step);
+    ``processing_ms_*``: from the matcher receiving that sample to the fix. At full
+    speed the stream is throttled by back-pressure, so the end-to-end figure is
+    dominated by messages waiting in the transport buffers; paced at real time x
+    N it is the latency a vehicle would see.
+    """
+    out = {}
+    for name, key in (("latency_ms", "bus.gravity_stamp_ns"), ("processing_ms", "bus.gravity_received_ns")):
+        lat = [(f.stamp_ns - int(f.diagnostics[key])) / 1e6 for f in fixes if key in f.diagnostics]
+        if lat:
+            a = np.array(lat)
+            out.update({f"{name}_median": float(np.median(a)), f"{name}_p99": float(np.percentile(a, 99)),
+                        f"{name}_max": float(a.max())})
+    return out
 
 
 def matcher_run(label: str, fixes: list[Fix]):

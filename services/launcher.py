@@ -194,10 +194,22 @@ class Bench:
                 raise BenchError(f"not ready after {timeout_s:.0f} s: {', '.join(missing)} (logs in {self.plan.out / 'logs'})")
             time.sleep(0.1)
 
-    def stop(self, grace_s: float = 10.0) -> dict[str, int | None]:
-        """SIGTERM every child still running (the router last), SIGKILL after ``grace_s`` [s]; exit codes."""
+    def stop(self, grace_s: float = 10.0, *, voluntary_s: float = 0.0) -> dict[str, int | None]:
+        """Stop the children; return their exit codes.
+
+        Waits up to ``voluntary_s`` [s] for the services to exit on their own (after
+        ``shutdown``), then sends SIGTERM to every child still running (the router
+        last) and SIGKILL after ``grace_s`` [s].
+        """
         others = [c for c in self.children if c.service != "router"]
         routers = [c for c in self.children if c.service == "router"]
+        deadline = time.monotonic() + voluntary_s
+        for c in others:
+            if c.proc and c.service in ("matcher", "evaluator", "recorder"):
+                try:
+                    c.proc.wait(max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    pass
         for group in (others, routers):
             for c in group:
                 if c.proc and c.proc.poll() is None:
@@ -222,6 +234,7 @@ class Bench:
         t0 = time.monotonic()
         exit_codes: dict = {}
         ready_s = stream_s = float("nan")
+        shutdown_sent = False
         try:
             self.start()
             conf = zenoh_config("client", connect=[self.endpoint])
@@ -247,9 +260,10 @@ class Bench:
                 if self.live:
                     self.live(self, final=True)
                 control.put(rt.stamper.make(Control, command="shutdown", detail={}))
+                shutdown_sent = True
                 self.recorder_done.wait(20.0)
         finally:
-            exit_codes = self.stop()
+            exit_codes = self.stop(voluntary_s=5.0 if shutdown_sent else 0.0)
         path = p.out / "results.json"
         if not path.exists():
             raise BenchError(f"the evaluator wrote no {path}")

@@ -120,11 +120,19 @@ def raw_epoch(ins: InsSolution, grav: GravitySample | None):
                     z=float(grav.anomaly_mgal) if grav is not None else float("nan"))
 
 
-def fix_message(stamper, label: str, fix, compute_ms: float, gravity_stamp_ns: int | None) -> Fix:
-    """The bus :class:`~messages.types.Fix` of a library fix."""
+def fix_message(stamper, label: str, fix, compute_ms: float, gravity_stamp_ns: int | None = None,
+                gravity_received_ns: int | None = None) -> Fix:
+    """The bus :class:`~messages.types.Fix` of a library fix.
+
+    ``gravity_stamp_ns`` / ``gravity_received_ns``: publication stamp of the newest
+    gravity sample in the fix, and when this service received it [ns], kept in the
+    diagnostics as ``bus.gravity_stamp_ns`` / ``bus.gravity_received_ns``.
+    """
     diag = scalar_diagnostics(fix.diagnostics)
     if gravity_stamp_ns is not None:
         diag["bus.gravity_stamp_ns"] = int(gravity_stamp_ns)
+    if gravity_received_ns is not None:
+        diag["bus.gravity_received_ns"] = int(gravity_received_ns)
     return stamper.make(
         Fix,
         matcher=label,
@@ -183,9 +191,13 @@ def main(argv: list[str] | None = None) -> int:
         status_pub = rt.publisher(keys.status(args.run, "matcher"))
 
         inbox: queue.Queue = queue.Queue(maxsize=QUEUE_SIZE)
-        rt.subscribe(keys.sensor_ins(args.run), inbox.put, expected=InsSolution)
-        rt.subscribe(keys.sensor_gravity(args.run), inbox.put, expected=GravitySample)
-        rt.subscribe(keys.control(args.run), inbox.put, expected=Control)
+
+        def enqueue(msg) -> None:  # blocks when full: back-pressure to the publisher
+            inbox.put((time.time_ns(), msg))
+
+        rt.subscribe(keys.sensor_ins(args.run), enqueue, expected=InsSolution)
+        rt.subscribe(keys.sensor_gravity(args.run), enqueue, expected=GravitySample)
+        rt.subscribe(keys.control(args.run), enqueue, expected=Control)
         rt.announce()
         log_event(log, "ready", matcher=label, name=name, map=maps.finest.name, seed=info.seed)
 
@@ -201,16 +213,17 @@ def main(argv: list[str] | None = None) -> int:
                 epochs += 1
                 sample = sampler.push(raw_epoch(ins, grav))
                 if grav is not None:
-                    process.grav_stamp = grav.stamp_ns
+                    process.grav_stamp = (grav.stamp_ns, received_ns.pop(grav.t_ns, None))
                 if sample is None:
                     continue
                 t0 = time.perf_counter()
                 fix = matcher.reset(sample) if sample.k == 0 else matcher.step(sample)
                 ms = (time.perf_counter() - t0) * 1e3
-                fix_pub.put(fix_message(rt.stamper, label, fix, ms, process.grav_stamp))
+                fix_pub.put(fix_message(rt.stamper, label, fix, ms, *process.grav_stamp))
                 n_fixes += 1
 
-        process.grav_stamp = None
+        process.grav_stamp = (None, None)
+        received_ns: dict[int, int] = {}  # gravity t_ns -> when the callback got it [ns]
 
         def finish(state: str = "done") -> None:
             detail = {"fixes": n_fixes, "epochs": epochs, "label": label, "name": name, "missing_gravity": pairer.missing_gravity,
@@ -220,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
 
         while not rt.stop_requested.is_set():
             try:
-                msg = inbox.get(timeout=0.2)
+                recv_ns, msg = inbox.get(timeout=0.2)
             except queue.Empty:
                 if eos_epochs is not None and not done and time.monotonic() - last_activity > EOS_IDLE_TIMEOUT_S:
                     process(pairer.flush())
@@ -231,6 +244,9 @@ def main(argv: list[str] | None = None) -> int:
             if isinstance(msg, InsSolution):
                 process(pairer.add_ins(msg))
             elif isinstance(msg, GravitySample):
+                if len(received_ns) > QUEUE_SIZE:  # orphans (INS lost): forget them
+                    received_ns.clear()
+                received_ns[msg.t_ns] = recv_ns
                 process(pairer.add_gravity(msg))
             elif isinstance(msg, Control):
                 if msg.command == "end_of_stream":

@@ -1,0 +1,291 @@
+"""The recorder service: every message of a run into one MCAP file.
+
+Subscribes (raw) to ``gravnav/<run>/**`` and writes each payload, byte for byte,
+to the MCAP channel of its key (``services/mcap_io.py`` describes the file). Each
+payload is decoded strictly on arrival (``messages.codec.decode``) to learn its
+kind and header: a malformed payload is counted in ``dropped_malformed``, logged
+and not written; sequence numbers are tracked per (kind, publisher) and gaps
+counted (an ``end_of_stream`` control adds the tail it announces but never came).
+
+The zenoh callback only decodes and enqueues; a writer thread drains a bounded
+queue into the file (a full queue blocks the callback, so nothing is dropped: with
+reliable BLOCK publishers the back-pressure reaches the source). The writer
+flushes finished chunks at least every ``--flush-interval`` seconds, so a killed
+recorder leaves a prefix that ``gravnav mcap recover`` turns into a valid file.
+
+The liveliness token is declared once the subscriber is. The recorder stops on
+SIGTERM / SIGINT, or ``--grace`` seconds after a ``shutdown`` control on
+``gravnav/<run>/control`` (to let in-flight messages land); it then closes the
+file (indexed, with summary), publishes a final ``ServiceStatus`` (state "done")
+on ``gravnav/<run>/status/recorder`` with the counts per kind and the gaps in its
+detail, logs a summary line and exits 0.
+
+Command line::
+
+    python -m services.recorder --run RUN --out session.mcap --connect tcp/127.0.0.1:7447
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import sys
+import threading
+import time
+from pathlib import Path
+
+from messages import keys
+from messages.codec import decode
+from messages.sequence import SequenceTracker
+from messages.types import MESSAGE_BY_KIND, Control, ServiceStatus
+from services.common import ServiceRuntime, add_zenoh_args, log_event, setup_logging, zenoh_config_from_args
+from services.mcap_io import DEFAULT_CHUNK_SIZE, McapSessionWriter
+
+SERVICE = "recorder"
+#: Default drain time after a ``shutdown`` control [s].
+DEFAULT_GRACE_S = 0.5
+#: Default bound of the callback-to-writer queue [messages].
+DEFAULT_QUEUE_SIZE = 10_000
+#: Default longest time between two flushes of the file [s].
+DEFAULT_FLUSH_INTERVAL_S = 1.0
+#: Time left to the final status to leave the session before it closes [s].
+STATUS_LINGER_S = 0.2
+
+_STOP = object()
+
+
+class Recorder:
+    """Decodes, accounts for and queues payloads; a writer thread puts them in the file.
+
+    Parameters
+    ----------
+    writer : McapSessionWriter
+        The open output.
+    run : str
+        Run id (the control key watched for ``shutdown``).
+    queue_size : int
+        Bound of the queue between callbacks and the writer thread [messages].
+    flush_interval_s : float
+        Longest time between two flushes of written data to the file [s].
+    log : logging.Logger
+        Logger for the writer thread's events.
+    """
+
+    def __init__(self, writer: McapSessionWriter, run: str, *, queue_size: int, flush_interval_s: float, log: logging.Logger):
+        self.writer = writer
+        self.control_key = keys.control(run)
+        self.flush_interval_s = flush_interval_s
+        self.log = log
+        self.tracker = SequenceTracker()
+        self.counts: dict[str, int] = {}  # written, per kind
+        self.shutdown_seen = threading.Event()
+        self.write_error: str | None = None
+        self._lock = threading.Lock()
+        self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        self._thread = threading.Thread(target=self._drain, name="recorder-writer", daemon=True)
+        self._accepting = True
+        self._eos: list[Control] = []
+        self.queue_high_water = 0
+
+    def start(self) -> None:
+        self._thread.start()
+
+    # -- zenoh callback side
+    def on_payload(self, data: bytes, key: str) -> None:
+        """Raw subscriber handler: decode strictly (DecodeError = malformed, counted by the runtime), enqueue."""
+        recv_ns = time.time_ns()
+        msg = decode(data)
+        with self._lock:
+            if not self._accepting:
+                return
+            self.tracker.track(msg)
+            if isinstance(msg, Control):
+                if msg.command == "end_of_stream":
+                    self._eos.append(msg)
+                elif msg.command == "shutdown" and key == self.control_key:
+                    self.shutdown_seen.set()
+        self._queue.put((key, data, msg.KIND, recv_ns, msg.stamp_ns, msg.seq))  # blocks when full: never drops
+        depth = self._queue.qsize()
+        if depth > self.queue_high_water:
+            self.queue_high_water = depth
+
+    # -- writer thread
+    def _drain(self) -> None:
+        last_flush = time.monotonic()
+        last_log_ns = 0
+        dirty = False
+        while True:
+            try:
+                item = self._queue.get(timeout=self.flush_interval_s / 2)
+            except queue.Empty:
+                item = None
+            if item is _STOP:
+                return
+            if item is not None and self.write_error is None:
+                key, data, kind, recv_ns, stamp_ns, seq = item
+                # log times never go back in write order, so log-time order is arrival order
+                last_log_ns = max(recv_ns, last_log_ns)
+                try:
+                    self.writer.write(key, data, kind, last_log_ns, stamp_ns, seq)
+                    with self._lock:
+                        self.counts[kind] = self.counts.get(kind, 0) + 1
+                    dirty = True
+                except Exception as exc:  # disk full, ...: keep draining so callbacks never block forever
+                    self.write_error = repr(exc)[:200]
+                    log_event(self.log, "write_error", logging.ERROR, error=self.write_error)
+            if dirty and time.monotonic() - last_flush >= self.flush_interval_s and self.write_error is None:
+                try:
+                    self.writer.flush()
+                except Exception as exc:
+                    self.write_error = repr(exc)[:200]
+                    log_event(self.log, "write_error", logging.ERROR, error=self.write_error)
+                last_flush, dirty = time.monotonic(), False
+
+    def stop(self, timeout_s: float = 30.0) -> None:
+        """Stop accepting, let the writer thread write what is queued, and join it."""
+        with self._lock:
+            self._accepting = False
+        self._queue.put(_STOP)
+        self._thread.join(timeout_s)
+
+    def gaps_with_announced_tails(self) -> SequenceTracker:
+        """The tracker after counting the tails announced by ``end_of_stream`` controls."""
+        with self._lock:
+            for msg in self._eos:
+                for kind, last in msg.detail.items():
+                    if kind in MESSAGE_BY_KIND and type(last) is int and last >= 0:
+                        self.tracker.end_of_stream(kind, msg.publisher, last)
+            self._eos.clear()
+            return self.tracker
+
+    def detail(self) -> dict:
+        """Flat status detail: ``count_<kind>``, ``gaps_<kind>``, late, duplicates, queue high water."""
+        tracker = self.gaps_with_announced_tails()
+        with self._lock:
+            out: dict = {f"count_{k}": n for k, n in sorted(self.counts.items())}
+            gaps: dict[str, int] = {}
+            for (kind, _pub), st in tracker.streams().items():
+                gaps[kind] = gaps.get(kind, 0) + st.gaps
+            out.update({f"gaps_{k}": n for k, n in sorted(gaps.items())})
+            out["written"] = sum(self.counts.values())
+            out["streams"] = len(tracker.streams())
+            out["late"] = tracker.late
+            out["duplicates"] = tracker.duplicates
+            out["queue_high_water"] = self.queue_high_water
+        if self.write_error:
+            out["write_error"] = self.write_error
+        return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m services.recorder", description="Record every message of a gravnav run into an MCAP file."
+    )
+    parser.add_argument("--run", required=True, help="run id to record (gravnav/<run>/**)")
+    parser.add_argument("--out", required=True, type=Path, help="output MCAP file (overwritten)")
+    parser.add_argument("--id", dest="instance", default=None, help="instance id (default recorder-<pid>-<hex>)")
+    parser.add_argument("--grace", type=float, default=DEFAULT_GRACE_S, help=f"drain time after shutdown [s] (default {DEFAULT_GRACE_S})")
+    parser.add_argument("--queue-size", type=int, default=DEFAULT_QUEUE_SIZE, help=f"writer queue bound [messages] (default {DEFAULT_QUEUE_SIZE})")
+    parser.add_argument(
+        "--flush-interval", type=float, default=DEFAULT_FLUSH_INTERVAL_S, help=f"longest time between file flushes [s] (default {DEFAULT_FLUSH_INTERVAL_S})"
+    )
+    parser.add_argument("--chunk-size", type=int, default=DEFAULT_CHUNK_SIZE, help=f"MCAP chunk size [bytes] (default {DEFAULT_CHUNK_SIZE})")
+    parser.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
+    add_zenoh_args(parser)
+    return parser
+
+
+def _check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    try:
+        keys.everything(args.run)
+    except ValueError as exc:
+        parser.error(f"--run: {exc}")
+    for name, value, ok in (
+        ("--grace", args.grace, args.grace >= 0),
+        ("--queue-size", args.queue_size, args.queue_size > 0),
+        ("--flush-interval", args.flush_interval, args.flush_interval > 0),
+        ("--chunk-size", args.chunk_size, args.chunk_size > 0),
+    ):
+        if not ok:
+            parser.error(f"{name} must be {'>= 0' if name == '--grace' else '> 0'}, got {value}")
+    if not args.out.parent.is_dir():
+        parser.error(f"--out: directory {str(args.out.parent)!r} does not exist")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Record until SIGTERM / SIGINT or a ``shutdown`` control; return the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _check_args(parser, args)
+    setup_logging(args.log_level.upper())
+    log = logging.getLogger(f"gravnav.services.{SERVICE}")
+    try:
+        config = zenoh_config_from_args(args)
+    except ValueError as exc:
+        parser.error(str(exc))
+    run = args.run
+    t_start = time.monotonic()
+    with ServiceRuntime(SERVICE, config=config, instance=args.instance, run_id=run, logger=log, announce=False) as rt:
+        try:
+            writer = McapSessionWriter(
+                args.out,
+                metadata={"run_id": run, "recorder": rt.instance, "key_expr": keys.everything(run)},
+                chunk_size=args.chunk_size,
+            )
+        except OSError as exc:
+            print(f"{parser.prog}: error: --out: cannot create {str(args.out)!r}: {exc.strerror or exc}", file=sys.stderr)
+            return 2
+        recorder = Recorder(writer, run, queue_size=args.queue_size, flush_interval_s=args.flush_interval, log=log)
+        recorder.start()
+        status_pub = rt.publisher(keys.status(run, SERVICE))
+        sub = rt.subscribe(keys.everything(run), recorder.on_payload, raw=True)
+        rt.announce()
+        log_event(log, "recording", run=run, out=str(args.out), key=keys.everything(run))
+        while not rt.stop_requested.is_set() and not recorder.shutdown_seen.is_set():
+            rt.stop_requested.wait(0.1)
+        reason = "signal" if rt.stop_requested.is_set() else "shutdown"
+        if reason == "shutdown":
+            rt.wait_stop(args.grace)
+        rt.unsubscribe(sub)
+        recorder.stop()
+        try:
+            writer.close()
+        except Exception as exc:
+            recorder.write_error = recorder.write_error or repr(exc)[:200]
+            log_event(log, "close_error", logging.ERROR, error=recorder.write_error)
+        detail = recorder.detail()
+        c = rt.counters
+        state = "error" if recorder.write_error else "done"
+        status = rt.stamper.make(
+            ServiceStatus,
+            service=SERVICE,
+            state=state,
+            received=c["received"],
+            published=c["published"],
+            dropped_malformed=c["dropped_malformed"],
+            gaps=recorder.tracker.gaps,
+            detail={"instance": rt.instance, "handler_errors": c["handler_errors"], "path": str(args.out), **detail},
+        )
+        status_pub.put(status)
+        size = args.out.stat().st_size if args.out.exists() else 0
+        log_event(
+            log,
+            "recorded",
+            run=run,
+            out=str(args.out),
+            reason=reason,
+            messages=detail["written"],
+            bytes=size,
+            received=c["received"],
+            dropped_malformed=c["dropped_malformed"],
+            gaps=recorder.tracker.gaps,
+            duration_s=f"{time.monotonic() - t_start:.2f}",
+            **{k: v for k, v in detail.items() if k.startswith("count_")},
+        )
+        time.sleep(STATUS_LINGER_S)
+    return 1 if recorder.write_error else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

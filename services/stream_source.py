@@ -1,0 +1,304 @@
+"""The source side of the stream protocol, shared by the simulator and the replayer.
+
+A *source* owns a run's sensor stream (``services/run_context.py`` describes the
+protocol). Both sources do the same thing once their data is ready:
+
+1. declare the stream publishers (:func:`declare_stream_publishers`: ins, gravity,
+   truth, run_info, control; reliable, congestion control BLOCK) and the run_info
+   queryable (``run_context.serve_run_info``);
+2. wait for ``start`` on ``gravnav/<run>/control`` (:func:`wait_for_start`, which
+   declares its control subscriber *before* announcing the liveliness token, so a
+   launcher that sends ``start`` on seeing the token is never missed), or start
+   at once;
+3. publish the stream (:func:`publish_stream` for per-epoch triples, or
+   :func:`publish_messages` for any sequence of truth / ins / gravity payloads):
+   wait (bounded) for subscribers on the sensor keys, publish the ``RunInfo``
+   once, then every message with this instance's header (run id, publisher id,
+   fresh per-kind seq, stamp), paced at ``realtime`` x the run clock (``t_ns``)
+   when ``realtime > 0`` or as fast as the subscribers take it (BLOCK) when 0,
+   and finally the ``end_of_stream`` control with ``detail = {"epochs": N, "ins":
+   last seq, "gravity": last seq, "truth": last seq}`` (-1 for a kind never sent).
+
+A payload is the dict of a message's payload fields, without the header:
+``truth``: ``t_ns, position, velocity``; ``ins``: ``t_ns, position, velocity,
+covariance``; ``gravity``: ``t_ns, anomaly_mgal`` (:func:`payload_fields` extracts
+it from a decoded message). A simulator calls::
+
+    pubs = declare_stream_publishers(rt, run)
+    serve_run_info(rt, run, info)
+    if wait_for_start(rt, run):
+        publish_stream(rt, run, info, epochs, realtime=args.realtime, log=log, publishers=pubs)
+
+with ``epochs`` an iterable of ``(truth_payload, ins_payload, gravity_payload)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from typing import Iterable, Iterator
+
+from messages import keys
+from messages.types import Control, GravitySample, InsSolution, Message, RunInfo, Truth
+from services.common import BusPublisher, ServiceRuntime, log_event
+
+#: Message type of each stream kind a source publishes.
+STREAM_TYPES: dict[str, type[Message]] = {"truth": Truth, "ins": InsSolution, "gravity": GravitySample}
+#: Header fields of every message (not part of a payload).
+HEADER_FIELDS = frozenset(f.name for f in dataclasses.fields(Message))
+#: Default bound on the wait for sensor subscribers [s].
+SUBSCRIBER_TIMEOUT_S = 10.0
+#: Epochs between two progress log lines.
+PROGRESS_EVERY = 10_000
+
+
+def payload_fields(msg: Message) -> dict:
+    """The payload fields of a message (every field but the header), by name."""
+    return {f.name: getattr(msg, f.name) for f in dataclasses.fields(msg) if f.name not in HEADER_FIELDS}
+
+
+@dataclass
+class StreamPublishers:
+    """The publishers of a source, one per key of the run."""
+
+    truth: BusPublisher
+    ins: BusPublisher
+    gravity: BusPublisher
+    run_info: BusPublisher
+    control: BusPublisher
+
+    def sensors(self) -> tuple[BusPublisher, BusPublisher]:
+        """The publishers the matchers subscribe to (ins, gravity)."""
+        return self.ins, self.gravity
+
+
+def declare_stream_publishers(rt: ServiceRuntime, run: str) -> StreamPublishers:
+    """Declare the truth, ins, gravity, run_info and control publishers of ``run`` (reliable, BLOCK)."""
+    return StreamPublishers(
+        truth=rt.publisher(keys.truth(run)),
+        ins=rt.publisher(keys.sensor_ins(run)),
+        gravity=rt.publisher(keys.sensor_gravity(run)),
+        run_info=rt.publisher(keys.run_info(run)),
+        control=rt.publisher(keys.control(run)),
+    )
+
+
+class ControlListener:
+    """Subscriber on ``gravnav/<run>/control`` remembering ``start`` and ``shutdown``.
+
+    Attributes
+    ----------
+    started, shutdown : threading.Event
+        Set when the command arrives (once set, they stay set).
+    """
+
+    def __init__(self, rt: ServiceRuntime, run: str):
+        self.rt = rt
+        self.started = threading.Event()
+        self.shutdown = threading.Event()
+        self._sub = rt.subscribe(keys.control(run), self._on_control, expected=Control)
+
+    def _on_control(self, msg: Control) -> None:
+        if msg.command == "start":
+            self.started.set()
+        elif msg.command == "shutdown":
+            self.shutdown.set()
+
+    def wait(self, event: threading.Event, timeout_s: float | None = None) -> bool:
+        """Wait for ``event`` (True); False on stop request, ``shutdown`` or timeout [s].
+
+        Waits in short slices so the main thread keeps running signal handlers.
+        """
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while not event.is_set():
+            if self.rt.stop_requested.is_set() or (event is not self.shutdown and self.shutdown.is_set()):
+                return False
+            left = 0.1 if deadline is None else min(0.1, deadline - time.monotonic())
+            if left <= 0:
+                return False
+            event.wait(left)
+        return True
+
+    def wait_shutdown_or_stop(self) -> None:
+        """Block until ``shutdown`` arrives or the runtime is asked to stop."""
+        while not (self.shutdown.is_set() or self.rt.stop_requested.is_set()):
+            self.shutdown.wait(0.1)
+
+    def close(self) -> None:
+        """Undeclare the subscriber."""
+        self.rt.unsubscribe(self._sub)
+
+
+def wait_for_start(
+    rt: ServiceRuntime, run: str, timeout_s: float | None = None, *, listener: ControlListener | None = None
+) -> bool:
+    """Subscribe to ``gravnav/<run>/control``, announce, and wait for ``start``.
+
+    Parameters
+    ----------
+    rt : ServiceRuntime
+        The source's runtime, preferably opened with ``announce=False``: the
+        liveliness token is declared here, after the control subscriber (a no-op
+        when already announced).
+    run : str
+        Run id.
+    timeout_s : float, optional
+        Give up after this long [s]; default wait forever.
+    listener : ControlListener, optional
+        An existing listener to reuse (it is then left declared).
+
+    Returns
+    -------
+    bool
+        True when ``start`` arrived; False on stop request (signal), ``shutdown``
+        or timeout.
+    """
+    own = listener is None
+    listener = listener or ControlListener(rt, run)
+    try:
+        rt.announce()
+        ok = listener.wait(listener.started, timeout_s)
+        log_event(rt.log, "start_received" if ok else "start_not_received", run=run)
+        return ok
+    finally:
+        if own:
+            listener.close()
+
+
+def _wait_for_sensor_subscribers(rt: ServiceRuntime, pubs: StreamPublishers, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not all(p.has_subscribers() for p in pubs.sensors()):
+        if rt.stop_requested.is_set() or time.monotonic() >= deadline:
+            return False
+        time.sleep(0.02)
+    return True
+
+
+def publish_messages(
+    rt: ServiceRuntime,
+    run: str,
+    info: RunInfo,
+    messages: Iterable[tuple[str, dict]],
+    *,
+    realtime: float = 0.0,
+    log: logging.Logger | None = None,
+    publishers: StreamPublishers | None = None,
+    subscriber_timeout_s: float = SUBSCRIBER_TIMEOUT_S,
+) -> dict:
+    """Publish a run's stream: RunInfo, every ``(kind, payload)`` in order, end_of_stream.
+
+    Parameters
+    ----------
+    rt : ServiceRuntime
+        The source's open runtime; its stamper fills the headers.
+    run : str
+        Run id (the keys); ``rt`` must have been made with ``run_id=run``.
+    info : RunInfo
+        Published once before the stream (the message served on the queryable).
+    messages : iterable of (str, dict)
+        ``kind`` in ``truth``, ``ins``, ``gravity`` and its payload fields.
+    realtime : float
+        Pace at this multiple of the run clock (``t_ns`` of each message, from the
+        first one); 0 publishes as fast as the subscribers take it.
+    log : logging.Logger, optional
+        Default ``rt.log``.
+    publishers : StreamPublishers, optional
+        Default: declared here.
+    subscriber_timeout_s : float
+        Bound on the wait for subscribers on the sensor keys [s]; on timeout the
+        stream is published anyway (and a warning logged).
+
+    Returns
+    -------
+    dict
+        The ``end_of_stream`` detail: ``epochs`` (ins messages published), ``ins``,
+        ``gravity``, ``truth`` (last seq, -1 if none), plus ``stopped`` = True when
+        a stop request cut the stream short.
+    """
+    if not realtime >= 0:
+        raise ValueError(f"realtime must be >= 0, got {realtime!r}")
+    log = log or rt.log
+    pubs = publishers or declare_stream_publishers(rt, run)
+    by_kind = {"truth": pubs.truth, "ins": pubs.ins, "gravity": pubs.gravity}
+    if not _wait_for_sensor_subscribers(rt, pubs, subscriber_timeout_s) and not rt.stop_requested.is_set():
+        log_event(log, "no_sensor_subscribers", logging.WARNING, run=run, waited_s=subscriber_timeout_s)
+    pubs.run_info.put(info)
+    n = {"truth": 0, "ins": 0, "gravity": 0}
+    stopped = False
+    t_first = wall0 = None
+    t0 = time.perf_counter()
+    log_event(log, "stream_start", run=run, realtime=realtime)
+    for kind, payload in messages:
+        if rt.stop_requested.is_set():
+            stopped = True
+            break
+        cls = STREAM_TYPES.get(kind)
+        if cls is None:
+            raise ValueError(f"kind must be one of {sorted(STREAM_TYPES)}, got {kind!r}")
+        if realtime > 0:
+            t_ns = int(payload["t_ns"])
+            if t_first is None:
+                t_first, wall0 = t_ns, time.monotonic()
+            delay = wall0 + (t_ns - t_first) / 1e9 / realtime - time.monotonic()
+            if delay > 0 and rt.wait_stop(delay):
+                stopped = True
+                break
+        by_kind[kind].put(rt.stamper.make(cls, **payload))
+        n[kind] += 1
+        if kind == "ins" and n["ins"] % PROGRESS_EVERY == 0:
+            log_event(log, "stream_progress", run=run, epochs=n["ins"], elapsed_s=f"{time.perf_counter() - t0:.1f}")
+    last = rt.stamper.last_seq()
+    detail = {"epochs": n["ins"], **{k: last.get(k, -1) for k in ("ins", "gravity", "truth")}}
+    if stopped:
+        detail["stopped"] = True
+    pubs.control.put(rt.stamper.make(Control, command="end_of_stream", detail=detail))
+    elapsed = time.perf_counter() - t0
+    log_event(
+        log,
+        "stream_end",
+        run=run,
+        epochs=n["ins"],
+        truth=n["truth"],
+        gravity=n["gravity"],
+        stopped=stopped,
+        elapsed_s=f"{elapsed:.3f}",
+        rate_hz=f"{sum(n.values()) / elapsed:.0f}" if elapsed > 0 else "-",
+    )
+    return detail
+
+
+def _flatten(epochs: Iterable[tuple[dict, dict, dict]]) -> Iterator[tuple[str, dict]]:
+    for truth, ins, gravity in epochs:
+        yield "truth", truth
+        yield "ins", ins
+        yield "gravity", gravity
+
+
+def publish_stream(
+    rt: ServiceRuntime,
+    run: str,
+    info: RunInfo,
+    epochs: Iterable[tuple[dict, dict, dict]],
+    *,
+    realtime: float = 0.0,
+    log: logging.Logger | None = None,
+    publishers: StreamPublishers | None = None,
+    subscriber_timeout_s: float = SUBSCRIBER_TIMEOUT_S,
+) -> dict:
+    """:func:`publish_messages` for epochs of ``(truth, ins, gravity)`` payload dicts, in that order.
+
+    Returns the ``end_of_stream`` detail (``epochs`` = epochs published).
+    """
+    return publish_messages(
+        rt,
+        run,
+        info,
+        _flatten(epochs),
+        realtime=realtime,
+        log=log,
+        publishers=publishers,
+        subscriber_timeout_s=subscriber_timeout_s,
+    )
