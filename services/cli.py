@@ -221,7 +221,8 @@ def cmd_mcap(args) -> int:
         return 0
     if args.action == "recover":
         out = Path(args.out or Path(args.file).with_suffix(".recovered.mcap"))
-        print(mcap_tools.recover(Path(args.file), out))
+        kept = mcap_tools.recover(Path(args.file), out)
+        print(f"wrote {out}: " + ", ".join(f"{k} {v}" for k, v in kept.items() if not isinstance(v, (dict, list))))
         return 0
     raise SystemExit(f"gravnav mcap: unknown action {args.action!r}")
 

@@ -118,6 +118,8 @@ def recover(path: str | os.PathLike, out: str | os.PathLike) -> dict:
     ------
     services.mcap_io.McapSessionError
         Missing or non-MCAP source, or ``out`` equal to ``path``.
+    OSError
+        When ``out`` cannot be written.
     """
     if Path(out).resolve() == Path(path).resolve():
         raise McapSessionError(f"{out}: the recovered file must not overwrite its source")

@@ -18,7 +18,8 @@ SIGTERM / SIGINT, or ``--grace`` seconds after a ``shutdown`` control on
 ``gravnav/<run>/control`` (to let in-flight messages land); it then closes the
 file (indexed, with summary), publishes a final ``ServiceStatus`` (state "done")
 on ``gravnav/<run>/status/recorder`` with the counts per kind and the gaps in its
-detail, logs a summary line and exits 0.
+detail, logs a summary line and exits 0 (1 when the file could not be written, or
+the zenoh session not opened; 2 for bad arguments, with a one-line error).
 
 Command line::
 
@@ -28,12 +29,15 @@ Command line::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import queue
 import sys
 import threading
 import time
 from pathlib import Path
+
+import zenoh
 
 from messages import keys
 from messages.codec import decode
@@ -226,7 +230,13 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(exc))
     run = args.run
     t_start = time.monotonic()
-    with ServiceRuntime(SERVICE, config=config, instance=args.instance, run_id=run, logger=log, announce=False) as rt:
+    rt = ServiceRuntime(SERVICE, config=config, instance=args.instance, run_id=run, logger=log, announce=False)
+    try:
+        rt.open()
+    except zenoh.ZError as exc:  # e.g. client mode and no router at --connect
+        print(f"{parser.prog}: error: cannot open the zenoh session: {str(exc).split('  at ')[0].strip()}", file=sys.stderr)
+        return 1
+    with contextlib.closing(rt):
         try:
             writer = McapSessionWriter(
                 args.out,
@@ -238,22 +248,26 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         recorder = Recorder(writer, run, queue_size=args.queue_size, flush_interval_s=args.flush_interval, log=log)
         recorder.start()
-        status_pub = rt.publisher(keys.status(run, SERVICE))
-        sub = rt.subscribe(keys.everything(run), recorder.on_payload, raw=True)
-        rt.announce()
-        log_event(log, "recording", run=run, out=str(args.out), key=keys.everything(run))
-        while not rt.stop_requested.is_set() and not recorder.shutdown_seen.is_set():
-            rt.stop_requested.wait(0.1)
-        reason = "signal" if rt.stop_requested.is_set() else "shutdown"
-        if reason == "shutdown":
-            rt.wait_stop(args.grace)
-        rt.unsubscribe(sub)
-        recorder.stop()
+        sub = None
         try:
-            writer.close()
-        except Exception as exc:
-            recorder.write_error = recorder.write_error or repr(exc)[:200]
-            log_event(log, "close_error", logging.ERROR, error=recorder.write_error)
+            status_pub = rt.publisher(keys.status(run, SERVICE))
+            sub = rt.subscribe(keys.everything(run), recorder.on_payload, raw=True)
+            rt.announce()
+            log_event(log, "recording", run=run, out=str(args.out), key=keys.everything(run))
+            while not rt.stop_requested.is_set() and not recorder.shutdown_seen.is_set():
+                rt.stop_requested.wait(0.1)
+            reason = "signal" if rt.stop_requested.is_set() else "shutdown"
+            if reason == "shutdown":
+                rt.wait_stop(args.grace)
+        finally:  # whatever happens, leave an indexed file
+            if sub is not None:
+                rt.unsubscribe(sub)
+            recorder.stop()
+            try:
+                writer.close()
+            except Exception as exc:
+                recorder.write_error = recorder.write_error or repr(exc)[:200]
+                log_event(log, "close_error", logging.ERROR, error=recorder.write_error)
         detail = recorder.detail()
         c = rt.counters
         state = "error" if recorder.write_error else "done"

@@ -1,0 +1,208 @@
+"""The replayer service: a recorded session fed back to the bus under a new run id.
+
+Reads an MCAP session file (``services/mcap_io.py``) before touching the bus: its
+``RunInfo`` (the first ``run_info`` message) and every ``truth``, ``ins`` and
+``gravity`` message recorded on that run's keys, in recorded (log-time) order. A
+missing, truncated or corrupt file, or one without a ``run_info``, stops it with a
+one-line error and exit code 2 (a zenoh session that cannot open, e.g. no router
+at ``--connect`` in client mode: one line and exit code 1).
+
+Then it acts as the run's source (``services/stream_source.py``): it serves the
+RunInfo, re-stamped with the new run id and its own publisher id, on the run_info
+queryable, declares its publishers, announces, waits for ``start`` on
+``gravnav/<run>/control`` (or starts at once with ``--autostart``), and publishes
+the RunInfo and every recorded message with a fresh header (new run id, its own
+publisher id, fresh per-kind seq, new stamp) and the recorded payload fields
+bit for bit, paced at ``--realtime X`` times the run clock (0, the default: as
+fast as the subscribers take it). It ends with ``end_of_stream`` and a
+``ServiceStatus`` "done", and exits 0 on SIGTERM / SIGINT or a ``shutdown`` control.
+
+A recorded payload that fails strict decoding is counted (``dropped_malformed``),
+logged and skipped.
+
+Command line::
+
+    python -m services.replayer --run replay-1 --mcap session.mcap --connect tcp/127.0.0.1:7447
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Iterator
+
+import zenoh
+
+from messages import keys
+from messages.codec import DecodeError, decode
+from messages.types import RunInfo
+from services.common import ServiceRuntime, add_zenoh_args, log_event, setup_logging, zenoh_config_from_args
+from services.mcap_io import McapSessionError, iter_session
+from services.run_context import serve_run_info
+from services.stream_source import (
+    STREAM_TYPES,
+    ControlListener,
+    declare_stream_publishers,
+    payload_fields,
+    publish_messages,
+    wait_for_start,
+)
+
+SERVICE = "replayer"
+
+
+class Recording:
+    """The parts of a session file a replay needs, read (and checked) up front.
+
+    Attributes
+    ----------
+    path : Path
+        The session file.
+    info : RunInfo
+        Its first ``run_info`` message, as recorded.
+    items : list of (str, bytes)
+        ``(kind, payload)`` of every truth / ins / gravity message recorded on the
+        keys of ``info.run_id``, in log-time order.
+    """
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.info = self._first_run_info()
+        run = self.info.run_id
+        topics = {keys.truth(run): "truth", keys.sensor_ins(run): "ins", keys.sensor_gravity(run): "gravity"}
+        self.items: list[tuple[str, bytes]] = [
+            (topics[m.topic], m.payload) for m in iter_session(self.path, topics=topics) if m.kind == topics[m.topic]
+        ]
+
+    def _first_run_info(self) -> RunInfo:
+        for m in iter_session(self.path, kinds=["run_info"]):
+            try:
+                info = decode(m.payload, RunInfo)
+            except DecodeError as exc:
+                raise McapSessionError(f"{self.path}: malformed run_info on {m.topic} ({exc})"[:300]) from None
+            try:
+                keys.run_info(info.run_id)
+            except ValueError as exc:
+                raise McapSessionError(f"{self.path}: run_info has an unusable run id ({exc})") from None
+            return info
+        raise McapSessionError(f"{self.path}: no run_info message in the recording (was the source's start recorded?)")
+
+    def counts(self) -> dict[str, int]:
+        """Messages to replay per kind."""
+        out = {k: 0 for k in STREAM_TYPES}
+        for kind, _ in self.items:
+            out[kind] += 1
+        return out
+
+
+def _decoded(rt: ServiceRuntime, items: list[tuple[str, bytes]]) -> Iterator[tuple[str, dict]]:
+    """``(kind, payload fields)`` of each recorded item; undecodable ones counted and skipped."""
+    for kind, data in items:
+        try:
+            msg = decode(data, STREAM_TYPES[kind])
+        except DecodeError as exc:
+            rt.count("dropped_malformed")  # the runtime's counter, so the status reports it
+            log_event(rt.log, "dropped_malformed", logging.WARNING, kind=kind, bytes=len(data), error=str(exc)[:200])
+            continue
+        yield kind, payload_fields(msg)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m services.replayer", description="Replay a recorded gravnav session (MCAP) under a new run id."
+    )
+    parser.add_argument("--run", required=True, help="run id of the replay (its keys gravnav/<run>/...)")
+    parser.add_argument("--mcap", required=True, type=Path, help="session file written by the recorder")
+    parser.add_argument(
+        "--realtime", type=float, default=0.0, help="pace at X times the recorded run clock; 0 = as fast as the subscribers take it (default)"
+    )
+    parser.add_argument("--autostart", action="store_true", help="start at once instead of waiting for the start control")
+    parser.add_argument("--subscriber-timeout", type=float, default=10.0, help="bound on the wait for sensor subscribers [s] (default 10)")
+    parser.add_argument("--id", dest="instance", default=None, help="instance id (default replayer-<pid>-<hex>)")
+    parser.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
+    add_zenoh_args(parser)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Replay until done, then wait for SIGTERM / SIGINT or ``shutdown``; return the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        keys.everything(args.run)
+    except ValueError as exc:
+        parser.error(f"--run: {exc}")
+    if not args.realtime >= 0:
+        parser.error(f"--realtime must be >= 0, got {args.realtime}")
+    if not args.subscriber_timeout >= 0:
+        parser.error(f"--subscriber-timeout must be >= 0, got {args.subscriber_timeout}")
+    try:
+        config = zenoh_config_from_args(args)
+    except ValueError as exc:
+        parser.error(str(exc))
+    setup_logging(args.log_level.upper())
+    log = logging.getLogger(f"gravnav.services.{SERVICE}")
+    t0 = time.perf_counter()
+    try:
+        recording = Recording(args.mcap)
+    except McapSessionError as exc:
+        print(f"{parser.prog}: error: --mcap: {exc}", file=sys.stderr)
+        return 2
+    counts = recording.counts()
+    log_event(
+        log,
+        "recording_loaded",
+        mcap=str(args.mcap),
+        recorded_run=recording.info.run_id,
+        load_ms=f"{(time.perf_counter() - t0) * 1e3:.0f}",
+        **counts,
+    )
+    run = args.run
+    rt = ServiceRuntime(SERVICE, config=config, instance=args.instance, run_id=run, logger=log, announce=False)
+    try:
+        rt.open()
+    except zenoh.ZError as exc:  # e.g. client mode and no router at --connect
+        print(f"{parser.prog}: error: cannot open the zenoh session: {str(exc).split('  at ')[0].strip()}", file=sys.stderr)
+        return 1
+    with contextlib.closing(rt):
+        rec = recording.info
+        info = rt.stamper.make(
+            RunInfo, scenario=rec.scenario, seed=rec.seed, config_json=rec.config_json, matchers=rec.matchers
+        )
+        serve_run_info(rt, run, info)
+        pubs = declare_stream_publishers(rt, run)
+        status_pub = rt.publisher(keys.status(run, SERVICE))
+        listener = ControlListener(rt, run)
+        if args.autostart:
+            rt.announce()
+            started = True
+        else:
+            started = wait_for_start(rt, run, listener=listener)
+        if not started:
+            log_event(log, "stopping", reason="stopped before start")
+            return 0
+        detail = publish_messages(
+            rt,
+            run,
+            info,
+            _decoded(rt, recording.items),
+            realtime=args.realtime,
+            log=log,
+            publishers=pubs,
+            subscriber_timeout_s=args.subscriber_timeout,
+        )
+        status_pub.put(
+            rt.status_message("done", {"mcap": str(args.mcap), "recorded_run": rec.run_id, **detail})
+        )
+        log_event(log, "replayed", run=run, mcap=str(args.mcap), recorded_run=rec.run_id, **detail)
+        listener.wait_shutdown_or_stop()
+        log_event(log, "stopping", reason="shutdown" if listener.shutdown.is_set() else "signal")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
