@@ -96,7 +96,13 @@ class BenchPlan:
         Label -> command template of a matcher started from an external command;
         ``{connect}``, ``{run}``, ``{label}`` and ``{python}`` are substituted.
     router : str or None
-        Endpoint of an existing router; None starts one on a free loopback port.
+        Endpoint of an existing router; None starts one (see ``router_listen``).
+    router_listen : str or None
+        Endpoint the started router listens on; default a free port on 127.0.0.1.
+    wrap : dict
+        Child name (``router``, ``map``, ``simulator``, ``evaluator``, ``recorder``,
+        ``matcher-<label>``) -> argv prefix to run it under, e.g. ``["ip", "netns",
+        "exec", "hostB"]`` to put one matcher in another network namespace.
     """
 
     run_id: str
@@ -108,6 +114,8 @@ class BenchPlan:
     router: str | None = None
     timeout_s: float = 900.0
     log_level: str = "INFO"
+    router_listen: str | None = None
+    wrap: dict[str, list[str]] = field(default_factory=dict)
 
 
 class Bench:
@@ -132,6 +140,7 @@ class Bench:
     def spawn(self, name: str, service: str, argv: list[str]) -> Child:
         logs = self.plan.out / "logs"
         logs.mkdir(parents=True, exist_ok=True)
+        argv = [*self.plan.wrap.get(name, []), *argv]
         child = Child(name, service, argv, logs / f"{name}.log")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         with open(child.log_path, "wb") as fh:
@@ -158,10 +167,10 @@ class Bench:
     def start(self) -> None:
         p = self.plan
         if self.endpoint is None:
-            port = free_loopback_port()
-            self.endpoint = f"tcp/127.0.0.1:{port}"
+            self.endpoint = p.router_listen or f"tcp/127.0.0.1:{free_loopback_port()}"
+            host, _, port = self.endpoint.split("/", 1)[1].rpartition(":")
             self.spawn("router", "router", self._module("services.router", ["--listen", self.endpoint]))
-            if not wait_tcp("127.0.0.1", port, 15.0):
+            if not wait_tcp(host, int(port), 15.0):
                 self.check_children(during="starting the router")
                 raise BenchError(f"the router did not listen on {self.endpoint} within 15 s")
         z = self.zenoh_args()

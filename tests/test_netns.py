@@ -1,0 +1,93 @@
+"""Two hosts on one machine: network namespaces joined by a veth pair.
+
+Namespace A holds the router (listening on its veth address only), the map,
+simulator, evaluator and recorder, and the launcher itself; namespace B holds
+matchers, which reach the router across the veth link. The fixes that arrive must
+equal the offline (single-process) run bit for bit. The addresses exist only
+inside the two namespaces the test creates and deletes.
+
+Skipped, with the reason, only where creating a network namespace is not
+permitted (it is in CI here).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import uuid
+
+import numpy as np
+import pytest
+
+from gravnav.experiment.plan import load_experiment
+from gravnav.experiment.runner import run_task
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ADDR_A, ADDR_B = "10.231.7.1", "10.231.7.2"
+PRESET, SEED = "strong", 3
+REMOTE = ["tercom", "pf"]
+LOCAL = ["ins"]
+
+
+def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    return subprocess.run(["ip", *args], capture_output=True, text=True, check=check, timeout=20)
+
+
+@pytest.fixture()
+def two_hosts():
+    tag = uuid.uuid4().hex[:6]
+    ns_a, ns_b = f"gnA{tag}", f"gnB{tag}"
+    veth_a, veth_b = f"gva{tag}", f"gvb{tag}"
+    probe = subprocess.run(["ip", "netns", "add", ns_a], capture_output=True, text=True)
+    if probe.returncode != 0:
+        pytest.skip(f"network namespaces not permitted here: `ip netns add` said {probe.stderr.strip()!r}")
+    try:
+        _ip("netns", "add", ns_b)
+        _ip("link", "add", veth_a, "netns", ns_a, "type", "veth", "peer", "name", veth_b, "netns", ns_b)
+        for ns, dev, addr in ((ns_a, veth_a, ADDR_A), (ns_b, veth_b, ADDR_B)):
+            _ip("-n", ns, "addr", "add", f"{addr}/24", "dev", dev)
+            _ip("-n", ns, "link", "set", dev, "up")
+            _ip("-n", ns, "link", "set", "lo", "up")
+        yield ns_a, ns_b
+    finally:
+        for ns in (ns_a, ns_b):
+            _ip("netns", "del", ns, check=False)
+
+
+def test_matchers_in_another_namespace_equal_the_single_host_run(two_hosts, tmp_path):
+    ns_a, ns_b = two_hosts
+    out = tmp_path / "run"
+    script = textwrap.dedent(f"""
+        import json, sys
+        from pathlib import Path
+        from services.launcher import Bench, simulated_plan
+        plan = simulated_plan({PRESET!r}, out=Path({str(out)!r}), seed={SEED}, matchers={LOCAL + REMOTE!r},
+                              overrides=["trajectory.duration_h=1.5"], timeout_s=300)
+        plan.router_listen = "tcp/{ADDR_A}:7447"
+        plan.wrap = {{f"matcher-{{m}}": ["ip", "netns", "exec", {ns_b!r}] for m in {REMOTE!r}}}
+        results = Bench(plan).run()
+        print(json.dumps({{"ok": True, "exit_codes": results["bench"]["exit_codes"]}}))
+    """)
+    proc = subprocess.run(["ip", "netns", "exec", ns_a, sys.executable, "-c", script], cwd=ROOT, capture_output=True,
+                          text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert all(code == 0 for code in summary["exit_codes"].values()), summary
+    # the remote matchers really ran in namespace B, connected across the veth link
+    for m in REMOTE:
+        log = (out / "logs" / f"matcher-{m}.log").read_text()
+        assert "event=ready" in log and "event=stream_done" in log
+    results = json.loads((out / "results.json").read_text())
+    assert results["bus"]["end_of_stream"]["epochs"] == 5401
+    for m in LOCAL + REMOTE:
+        assert results["bus"]["matchers"][m]["fixes_received"] == 91 and results["bus"]["matchers"][m]["message_gaps"] == 0
+
+    exp = load_experiment(PRESET, matchers=LOCAL + REMOTE, overrides={"trajectory": {"duration_h": 1.5}})
+    offline = run_task(exp.runs[0].scenario, SEED, exp.runs[0].cases)
+    tracks = np.load(out / "tracks" / f"{PRESET}-seed{SEED}.npz")
+    for m in LOCAL + REMOTE:
+        np.testing.assert_array_equal(tracks[m], offline["tracks"][m], err_msg=m)
+        np.testing.assert_array_equal(tracks[m + ".cov"], offline["tracks"][m + ".cov"], err_msg=m)
