@@ -174,11 +174,12 @@ def print_bus_summary(results: dict) -> None:
 def cmd_bench(args) -> int:
     from services.launcher import Bench, LiveTable, expected_samples, simulated_plan
 
-    matchers = args.matchers.split(",") if args.matchers else None
+    matchers = [m for m in args.matchers.split(",") if m] if args.matchers is not None else None
     out = Path(args.out or f"runs/bench-{args.preset}-seed{args.seed}")
     plan = simulated_plan(args.preset, out=out, seed=args.seed, matchers=matchers, overrides=args.set,
                           realtime=args.realtime, external=_external(args.external), router=args.router,
-                          timeout_s=args.timeout, log_level=args.log_level)
+                          timeout_s=args.timeout, log_level=args.log_level, run_id=args.run_id,
+                          remote=[m for m in (args.remote or "").split(",") if m])
     print(f"gravnav bench: run {plan.run_id}, '{args.preset}' seed {args.seed}, matchers "
           f"{', '.join(plan.labels + list(plan.external))} -> {out}", flush=True)
     results = Bench(plan, live=LiveTable(expected_samples(plan))).run()
@@ -312,6 +313,10 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--external", action="append", metavar="LABEL=COMMAND",
                     help="also start a matcher from a shell command; {connect} {run} {label} {python} are substituted (repeatable)")
     be.add_argument("--router", metavar="ENDPOINT", help="use this running router instead of starting one")
+    be.add_argument("--run-id", help="run id (default: a new timestamped id); give it to matchers on other hosts")
+    be.add_argument("--remote", metavar="LABELS",
+                    help="comma-separated labels of matchers started on other hosts (`gravnav serve matcher --run RUN ...`): "
+                         "waited for and evaluated, not started here; `--matchers ''` starts no local matcher")
     be.add_argument("--timeout", type=float, default=900.0, help="give up after this long streaming [s]")
     be.add_argument("--log-level", default="INFO", help="log level of the services (logs in RUN/logs/)")
     be.set_defaults(func=cmd_bench)

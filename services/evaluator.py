@@ -104,15 +104,29 @@ def latency_ms(fixes: list[Fix]) -> dict:
     return out
 
 
-def matcher_run(label: str, fixes: list[Fix]):
-    """The library's ``MatcherRun`` of a matcher's bus fixes (ordered by k)."""
+def matcher_run(label: str, fixes: list[Fix], t_samples: np.ndarray):
+    """The library's ``MatcherRun`` of a matcher's bus fixes, one entry per matching sample.
+
+    A sample whose fix never arrived gets a NaN position and no covariance (scored
+    as missing); a fix with ``k`` beyond the run's samples is ignored.
+    """
     from gravnav.experiment.runner import MatcherRun
     from gravnav.matchers.base import Fix as LibFix
 
-    fixes = sorted(fixes, key=lambda f: f.k)
-    lib = [LibFix(k=f.k, t=f.t_ns / 1e9, position=np.array(f.position), covariance=None if f.covariance is None else np.array(f.covariance),
-                  matched=f.matched, diagnostics=dict(f.diagnostics)) for f in fixes]
-    return MatcherRun(label, lib, np.array([f.compute_ms for f in fixes], dtype=float))
+    by_k = {f.k: f for f in fixes}
+    lib, step_ms = [], []
+    for k, t in enumerate(t_samples):
+        f = by_k.get(k)
+        if f is None:
+            lib.append(LibFix(k=k, t=float(t), position=np.full(2, np.nan), covariance=None, matched=False,
+                              diagnostics={"missing": True}))
+            step_ms.append(np.nan)
+            continue
+        lib.append(LibFix(k=f.k, t=f.t_ns / 1e9, position=np.array(f.position),
+                          covariance=None if f.covariance is None else np.array(f.covariance),
+                          matched=f.matched, diagnostics=dict(f.diagnostics)))
+        step_ms.append(f.compute_ms)
+    return MatcherRun(label, lib, np.array(step_ms, dtype=float))
 
 
 def bus_section(rt: ServiceRuntime, book: FixBook, labels: list[str], wall_s: float) -> dict:
@@ -151,10 +165,11 @@ def write_run(out: Path, info: RunInfo, world, samples, book: FixBook, labels: l
         fixes = book.fixes.get(label, [])
         if not fixes:
             continue
-        run = matcher_run(label, fixes)
+        t_samples = np.array([s.t for s in samples])
+        run = matcher_run(label, fixes, t_samples)
         runs.append(run)
         nan = np.full(2, np.nan)  # a fix whose truth sample was lost is scored as missing
-        truths.append(np.array([book.truth.get(f.t_ns, nan) for f in sorted(fixes, key=lambda f: f.k)]))
+        truths.append(np.array([book.truth.get(int(round(f.t * 1e9)), nan) for f in run.fixes]))
         status = book.done.get(label)
         name = str(status.detail.get("name", label)) if status else label
         cases.append(Case(label, name, dict(config.experiment.matcher_options.get(label, {}))))
@@ -167,6 +182,9 @@ def write_run(out: Path, info: RunInfo, world, samples, book: FixBook, labels: l
     results["bus"] = bus
     for label, row in results["matchers"].items():
         row["message_gaps"] = bus["matchers"][label]["message_gaps"]
+        row["fixes"] = bus["matchers"][label]["fixes_received"]
+        for seed_row in row.get("per_seed", []):
+            seed_row["fixes"] = row["fixes"]
     write_results(out, results, [task])
     write_report(out, results)
     try:

@@ -99,6 +99,9 @@ class BenchPlan:
         Endpoint of an existing router; None starts one (see ``router_listen``).
     router_listen : str or None
         Endpoint the started router listens on; default a free port on 127.0.0.1.
+    remote : list of str
+        Labels of matchers started elsewhere (another host) that join the run:
+        not started here, but waited for and evaluated.
     wrap : dict
         Child name (``router``, ``map``, ``simulator``, ``evaluator``, ``recorder``,
         ``matcher-<label>``) -> argv prefix to run it under, e.g. ``["ip", "netns",
@@ -116,6 +119,7 @@ class BenchPlan:
     log_level: str = "INFO"
     router_listen: str | None = None
     wrap: dict[str, list[str]] = field(default_factory=dict)
+    remote: list[str] = field(default_factory=list)
 
 
 class Bench:
@@ -134,7 +138,7 @@ class Bench:
 
     @property
     def all_labels(self) -> list[str]:
-        return list(self.plan.labels) + list(self.plan.external)
+        return list(self.plan.labels) + list(self.plan.external) + list(self.plan.remote)
 
     # -- children
     def spawn(self, name: str, service: str, argv: list[str]) -> Child:
@@ -334,7 +338,7 @@ DEFAULT_BENCH_MATCHERS = ("ins", "tercom", "iccp", "sitan", "pf", "pc-mapf-gm")
 def simulated_plan(preset: str, *, out: Path, seed: int = 0, matchers: list[str] | None = None,
                    overrides: list[str] | None = None, realtime: float = 0.0, external: dict[str, str] | None = None,
                    router: str | None = None, run_id: str | None = None, timeout_s: float = 900.0,
-                   log_level: str = "INFO") -> BenchPlan:
+                   log_level: str = "INFO", remote: list[str] | None = None) -> BenchPlan:
     """The plan of a simulated bench run of scenario ``preset`` with ``seed``.
 
     The scenario is resolved here first, so a bad preset or override fails before
@@ -346,16 +350,17 @@ def simulated_plan(preset: str, *, out: Path, seed: int = 0, matchers: list[str]
     from services.scenario_args import overrides_from
 
     load_scenario(preset, overrides_from(overrides))
-    labels = list(matchers) if matchers else list(DEFAULT_BENCH_MATCHERS)
+    labels = list(matchers) if matchers is not None else list(DEFAULT_BENCH_MATCHERS)
     unknown = [m for m in labels if m not in available()]
     if unknown:
         raise BenchError(f"--matchers: unknown matcher(s) {', '.join(unknown)}; available: {', '.join(available())}")
     run_id = keys.check_chunk(run_id or new_run_id(), "run id")
     sets = [a for item in overrides or [] for a in ("--set", item)]
     source = ["services.simulator", "--preset", preset, *sets, "--seed", str(seed), "--matchers",
-              ",".join(labels + list(external or {})), "--realtime", str(realtime)]
+              ",".join(labels + list(external or {}) + list(remote or [])), "--realtime", str(realtime)]
     return BenchPlan(run_id=run_id, out=Path(out), source=source, map_args=["--from-run", run_id], labels=labels,
-                     external=dict(external or {}), router=router, timeout_s=timeout_s, log_level=log_level)
+                     external=dict(external or {}), router=router, timeout_s=timeout_s, log_level=log_level,
+                     remote=list(remote or []))
 
 
 def expected_samples(plan: BenchPlan) -> int:

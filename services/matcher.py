@@ -44,6 +44,8 @@ from services.common import ServiceRuntime, add_zenoh_args, log_event, new_insta
 
 #: Queue between the zenoh callbacks and the matcher loop [messages].
 QUEUE_SIZE = 256
+#: Before the first fix, wait this long for a subscriber (the evaluator) to be known [s].
+FIRST_FIX_WAIT_S = 10.0
 #: After end_of_stream, give up waiting for missing epochs after this idle time [s].
 EOS_IDLE_TIMEOUT_S = 5.0
 
@@ -219,6 +221,8 @@ def main(argv: list[str] | None = None) -> int:
                 t0 = time.perf_counter()
                 fix = matcher.reset(sample) if sample.k == 0 else matcher.step(sample)
                 ms = (time.perf_counter() - t0) * 1e3
+                if n_fixes == 0 and not fix_pub.wait_for_subscribers(FIRST_FIX_WAIT_S):
+                    log_event(log, "no_fix_subscriber", logging.WARNING, waited_s=FIRST_FIX_WAIT_S)
                 fix_pub.put(fix_message(rt.stamper, label, fix, ms, *process.grav_stamp))
                 n_fixes += 1
 

@@ -9,6 +9,7 @@ module; a replay of its recording runs once more through the whole bus.
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,12 +22,16 @@ PRESET = "strong"
 SETS = ["trajectory.duration_h=1.5"]
 MATCHERS = ["ins", "tercom", "iccp", "sitan", "pf", "pc-mapf-gm"]
 SEED = 3
+#: A matcher that imports neither gravnav nor messages (zenoh + msgpack + the JSON Schemas only).
+FOREIGN = ("{python} " + str(Path(__file__).resolve().parents[1] / "examples" / "foreign_matcher" / "foreign_matcher.py")
+           + " --connect {connect} --run {run} --label {label}")
 
 
 @pytest.fixture(scope="module")
 def bench_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench")
-    plan = simulated_plan(PRESET, out=out, seed=SEED, matchers=MATCHERS, overrides=SETS, timeout_s=300)
+    plan = simulated_plan(PRESET, out=out, seed=SEED, matchers=MATCHERS, overrides=SETS, timeout_s=300,
+                          external={"foreign": FOREIGN})
     results = Bench(plan).run()
     return out, plan, results
 
@@ -44,7 +49,7 @@ def test_bench_writes_the_run_folder(bench_run):
     assert results["schema"] == "gravnav.results/1"
     assert results["run_id"] == plan.run_id
     assert results["seeds"] == [SEED]
-    assert set(results["matchers"]) == set(MATCHERS)
+    assert set(results["matchers"]) == set(MATCHERS) | {"foreign"}
     for label, row in results["matchers"].items():
         assert row["fixes"] == 91, label
         assert row["message_gaps"] == 0, label
@@ -64,6 +69,14 @@ def test_bench_counts_messages_without_gaps(bench_run):
         assert m["fixes_received"] == m["fixes_published"] == 91
         assert m["sensor_gaps_seen_by_matcher"] == 0 and m["dropped_malformed_by_matcher"] == 0
         assert 0.0 < m["latency_ms_median"] <= m["latency_ms_p99"]
+
+
+def test_a_foreign_matcher_is_evaluated_beside_the_built_in_ones(bench_run):
+    _, _, results = bench_run
+    row = results["matchers"]["foreign"]
+    assert row["fixes"] == 91 and row["message_gaps"] == 0
+    assert np.isfinite(row["rmse_m"]) and np.isfinite(row["step_ms_median"])
+    assert results["bus"]["matchers"]["foreign"]["matcher_status"] == "done"
 
 
 def test_streaming_equals_offline(bench_run, offline_run):

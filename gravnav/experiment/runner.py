@@ -86,8 +86,8 @@ def score_run(run: MatcherRun, p_true: np.ndarray, *, score_from: int, success_r
     if np.isfinite(cov).all():
         row.update(consistency(pos, cov, truth))
     steps = run.step_ms[1:] if len(run.step_ms) > 1 else run.step_ms
-    row["step_ms_median"] = float(np.median(steps))
-    row["step_ms_p95"] = float(np.percentile(steps, 95))
+    row["step_ms_median"] = float(np.nanmedian(steps)) if np.isfinite(steps).any() else float("nan")
+    row["step_ms_p95"] = float(np.nanpercentile(steps, 95)) if np.isfinite(steps).any() else float("nan")
     row["diverged_steps"] = int(sum(bool(f.diagnostics.get("diverged", False)) for f in run.fixes))
     row["fixes"] = len(run.fixes)
     return row
