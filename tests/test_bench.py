@@ -16,6 +16,7 @@ import pytest
 
 from gravnav.experiment.plan import load_experiment
 from gravnav.experiment.runner import run_task
+from services.cli import main as cli_main
 from services.launcher import Bench, BenchError, compare_with_recording, replay_plan, simulated_plan
 
 PRESET = "strong"
@@ -90,15 +91,38 @@ def test_streaming_equals_offline(bench_run, offline_run):
     np.testing.assert_array_equal(tracks["pcrlb"], offline_run["tracks"]["pcrlb"])
 
 
-def test_replay_reproduces_the_recorded_fixes(bench_run, tmp_path):
+def test_replay_reproduces_the_recorded_fixes(bench_run, tmp_path, capsys):
     out, _, _ = bench_run
-    plan = replay_plan(out / "session.mcap", out=tmp_path / "replay", timeout_s=300)
-    assert plan.labels == MATCHERS
-    results = Bench(plan).run()
-    verdict = compare_with_recording(out / "session.mcap", tmp_path / "replay" / "session.mcap", plan.labels)
+    plan = replay_plan(out / "session.mcap", out=tmp_path / "unused")
+    assert plan.labels == MATCHERS  # the foreign matcher is not a registered one: not replayed
+    code = cli_main(["replay", str(out / "session.mcap"), "--out", str(tmp_path / "replay"), "--timeout", "300"])
+    printed = capsys.readouterr().out
+    assert code == 0, printed
+    results = json.loads((tmp_path / "replay" / "results.json").read_text())
+    verdict = results["replay"]
     assert verdict["identical"], verdict
-    assert all(v["fixes"] == 91 for v in verdict["matchers"].values())
+    assert all(v["fixes"] == 91 and v["identical"] for v in verdict["matchers"].values())
     assert set(results["matchers"]) == set(MATCHERS)
+    assert "identical" in printed
+    # and the comparison is not vacuous: a recording compared with itself minus one matcher's fixes differs
+    again = compare_with_recording(out / "session.mcap", tmp_path / "replay" / "session.mcap", MATCHERS + ["foreign"])
+    assert not again["identical"] and again["matchers"]["foreign"]["first_difference"]
+
+
+def test_mcap_info_summarizes_the_recording(bench_run, capsys):
+    out, plan, _ = bench_run
+    assert cli_main(["mcap", "info", str(out / "session.mcap")]) == 0
+    text = capsys.readouterr().out
+    assert f"gravnav/{plan.run_id}/sensor/gravity" in text and "5401" in text
+    assert "seq gaps:    0" in text
+
+
+def test_serve_dispatches_to_every_service(capsys):
+    for name in ("router", "map", "simulator", "replayer", "matcher", "recorder", "evaluator"):
+        with pytest.raises(SystemExit) as exc:
+            cli_main(["serve", name, "--help"])
+        assert exc.value.code == 0, name
+        assert "--connect" in capsys.readouterr().out, name
 
 
 def test_replay_of_a_missing_recording_is_a_clear_error(tmp_path):
