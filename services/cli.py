@@ -169,6 +169,10 @@ def print_bus_summary(results: dict) -> None:
             lat = f"{r.get('latency_ms_median', nan):.1f} / {r.get('latency_ms_p99', nan):.1f}"
             proc = f"{r.get('processing_ms_median', nan):.2f} / {r.get('processing_ms_p99', nan):.2f}"
             print(f"{label:24s} {r['fixes_received']:6d} {r['message_gaps']:5d} {lat:>26s} {proc:>16s}")
+        if not bench.get("realtime"):
+            print("(latency: gravity sample published -> fix published. Unpaced, the simulator runs as fast as the slowest\n"
+                  " matcher takes it, so this is mostly time spent queued in transport buffers; `--realtime X` measures\n"
+                  " the latency a vehicle would see.)")
 
 
 def cmd_bench(args) -> int:

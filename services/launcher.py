@@ -287,6 +287,7 @@ class Bench:
             "ready_s": round(ready_s, 2),
             "stream_s": round(stream_s, 2),
             "router": self.endpoint,
+            "realtime": float(p.source[p.source.index("--realtime") + 1]) if "--realtime" in p.source else 0.0,
             "session_mcap": str(p.out / "session.mcap"),
             "recorder": dict(rec.detail) if rec else None,
             "exit_codes": exit_codes,
