@@ -22,6 +22,7 @@ import logging
 import sys
 from typing import Iterator
 
+from messages import keys
 from services.common import ServiceRuntime, add_zenoh_args, log_event, setup_logging, zenoh_config_from_args
 from services.scenario_args import add_scenario_args, scenario_from_args
 
@@ -66,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     from gravnav.scenario.world import build_world
     from services.run_context import make_run_info, serve_run_info
-    from services.stream_source import declare_stream_publishers, publish_stream, wait_for_start
+    from services.stream_source import ControlListener, declare_stream_publishers, publish_stream, wait_for_start
 
     args = build_parser().parse_args(argv)
     setup_logging(args.log_level.upper())
@@ -84,12 +85,16 @@ def main(argv: list[str] | None = None) -> int:
         serve_run_info(rt, args.run, info)  # answered at once: map, matchers and evaluator start in parallel
         world = build_world(config, args.seed)
         log_event(log, "world_built", scenario=config.name, seed=args.seed, epochs=len(world.ins.t))
+        status_pub = rt.publisher(keys.status(args.run, "simulator"))
+        listener = ControlListener(rt, args.run)
         if args.autostart:
             rt.announce()
-        elif not wait_for_start(rt, args.run):
+        elif not wait_for_start(rt, args.run, listener=listener):
             return 0
-        publish_stream(rt, args.run, info, world_epochs(world), realtime=args.realtime, log=log, publishers=pubs)
-        rt.wait_stop()
+        eos = publish_stream(rt, args.run, info, world_epochs(world), realtime=args.realtime, log=log, publishers=pubs)
+        status_pub.put(rt.status_message("done", {"scenario": config.name, "seed": args.seed, **eos}))
+        log_event(log, "stream_done", **eos)
+        listener.wait_shutdown_or_stop()
     return 0
 
 
