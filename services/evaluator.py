@@ -104,7 +104,7 @@ def latency_ms(fixes: list[Fix]) -> dict:
     return out
 
 
-def matcher_run(label: str, fixes: list[Fix], t_samples: np.ndarray):
+def matcher_run(label: str, fixes: list[Fix], t_samples: np.ndarray, bias_mode: str | None = None):
     """The library's ``MatcherRun`` of a matcher's bus fixes, one entry per matching sample.
 
     A sample whose fix never arrived gets a NaN position and no covariance (scored
@@ -126,7 +126,16 @@ def matcher_run(label: str, fixes: list[Fix], t_samples: np.ndarray):
                           covariance=None if f.covariance is None else np.array(f.covariance),
                           matched=f.matched, diagnostics=dict(f.diagnostics)))
         step_ms.append(f.compute_ms)
-    return MatcherRun(label, lib, np.array(step_ms, dtype=float))
+    return MatcherRun(label, lib, np.array(step_ms, dtype=float), bias_mode)
+
+
+def _bias_mode(name: str, options: dict) -> str | None:
+    """The bias handling of a registered matcher's config (None for a foreign one)."""
+    from gravnav.matchers.registry import available, make_config
+
+    if name not in available():
+        return None
+    return getattr(make_config(name, options), "bias", None)
 
 
 def bus_section(rt: ServiceRuntime, book: FixBook, labels: list[str], wall_s: float) -> dict:
@@ -166,12 +175,13 @@ def write_run(out: Path, info: RunInfo, world, samples, book: FixBook, labels: l
         if not fixes:
             continue
         t_samples = np.array([s.t for s in samples])
-        run = matcher_run(label, fixes, t_samples)
+        status = book.done.get(label)
+        name = str(status.detail.get("name", label)) if status else label
+        options = dict(config.experiment.matcher_options.get(label, {}))
+        run = matcher_run(label, fixes, t_samples, _bias_mode(name, options))
         runs.append(run)
         nan = np.full(2, np.nan)  # a fix whose truth sample was lost is scored as missing
         truths.append(np.array([book.truth.get(int(round(f.t * 1e9)), nan) for f in run.fixes]))
-        status = book.done.get(label)
-        name = str(status.detail.get("name", label)) if status else label
         cases.append(Case(label, name, dict(config.experiment.matcher_options.get(label, {}))))
     task = assemble_task(world, samples, runs, truths)
     exp = Experiment(name=info.scenario, description=config.description,

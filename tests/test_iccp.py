@@ -103,7 +103,7 @@ def test_endpoint_covariance_translation_only_matches_information():
 
 
 def test_config_validation_names_the_field():
-    for bad, field in [({"bias": "state"}, "bias"), ({"max_iterations": 0}, "max_iterations"),
+    for bad, field in [({"bias": "estimated"}, "bias"), ({"max_iterations": 0}, "max_iterations"),
                        ({"tolerance_m": 0.0}, "tolerance_m"), ({"weighting": "huber"}, "weighting"),
                        ({"min_points": 2}, "min_points"), ({"max_projection_cells": 0.0}, "max_projection_cells"),
                        ({"rotation": "yes"}, "rotation"), ({"window": 1}, "window")]:

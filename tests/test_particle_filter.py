@@ -75,7 +75,7 @@ def test_registered_with_switches(name, switches):
         ("eps_A", 0.0),
         ("resample_threshold", 1.5),
         ("resampler", "magic"),
-        ("bias", "state"),
+        ("bias", "estimated"),
         ("beta", (0.5, 0.6, 0.1)),
         ("beta", "fixed"),
         ("suitability", "yes"),

@@ -113,7 +113,7 @@ def test_window_lag_factor():
 
 
 def test_config_validation_names_the_field():
-    for bad, field in [({"cost": "xcorr"}, "cost"), ({"bias": "state"}, "bias"), ({"window": 1}, "window"),
+    for bad, field in [({"cost": "xcorr"}, "cost"), ({"bias": "estimated"}, "bias"), ({"window": 1}, "window"),
                        ({"min_valid_fraction": 0.0}, "min_valid_fraction"), ({"kappa": -1.0}, "kappa"),
                        ({"search_radius_m": 0.0}, "search_radius_m"), ({"refine_levels": -1}, "refine_levels"),
                        ({"covariance": "laplace"}, "covariance"), ({"min_samples": 100}, "min_samples"),

@@ -53,6 +53,7 @@ class MatcherRun:
     label: str
     fixes: list[Fix]
     step_ms: np.ndarray
+    bias_mode: str | None = None
 
     @property
     def positions(self) -> np.ndarray:
@@ -73,7 +74,7 @@ def run_case(world: World, case: Case, samples: list[MatchingSample]) -> Matcher
         fix = matcher.reset(sample) if i == 0 else matcher.step(sample)
         step_ms[i] = (time.perf_counter() - t0) * 1e3
         fixes.append(fix)
-    return MatcherRun(case.label, fixes, step_ms)
+    return MatcherRun(case.label, fixes, step_ms, getattr(matcher.config, "bias", None))
 
 
 def score_run(run: MatcherRun, p_true: np.ndarray, *, score_from: int, success_radius_m: float) -> dict:
@@ -89,6 +90,11 @@ def score_run(run: MatcherRun, p_true: np.ndarray, *, score_from: int, success_r
     row["step_ms_median"] = float(np.nanmedian(steps)) if np.isfinite(steps).any() else float("nan")
     row["step_ms_p95"] = float(np.nanpercentile(steps, 95)) if np.isfinite(steps).any() else float("nan")
     row["diverged_steps"] = int(sum(bool(f.diagnostics.get("diverged", False)) for f in run.fixes))
+    row["no_map_fixes"] = int(sum(f.diagnostics.get("on_map") is False for f in run.fixes))
+    row["bias"] = run.bias_mode
+    biases = [f.diagnostics.get("bias_mgal") for f in run.fixes]
+    biases = [float(b) for b in biases if b is not None and np.isfinite(b)]
+    row["bias_final_mgal"] = biases[-1] if biases else None
     row["fixes"] = len(run.fixes)
     return row
 
@@ -117,6 +123,9 @@ def assemble_task(world: World, samples: list[MatchingSample], runs: list[Matche
                                     success_radius_m=world.config.experiment.success_radius_m)
         tracks[run.label] = run.positions
         tracks[run.label + ".cov"] = run.covariances
+        radius = np.array([f.diagnostics.get("search_radius_m", np.nan) for f in run.fixes], dtype=float)
+        if np.isfinite(radius).any():  # the search radius the matcher used (for the suitability figure)
+            tracks[run.label + ".search_radius_m"] = radius
     bounds = accuracy_bounds(world, samples, score_from=score_from, per_sample=True)
     tracks["pcrlb"] = bounds.pop("pcrlb_per_sample_m")
     return {"scenario": world.config.name, "seed": int(world.seed), "rows": rows, "bounds": bounds, "tracks": tracks}

@@ -57,6 +57,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gravnav.matchers.bias import BiasEstimator
 from gravnav.matchers.base import Fix, Matcher, MatcherConfig
 from gravnav.matchers.registry import register
 from gravnav.matchers.tercom import (
@@ -241,8 +242,18 @@ class IccpConfig(MatcherConfig):
     ----------
     window : int
         L, matching samples per window [-]; matching starts once L exist.
-    bias : {"none", "mean"}
-        "mean" removes the window mean of z - m from the contour levels.
+    bias : {"none", "mean", "state"}
+        Datum offset (ALGORITHM.md §9): "mean" estimates it from each window
+        (:func:`datum_estimate`) and removes it from the contour levels; "state"
+        subtracts a carried estimate b (``bias.py``), updated after each accepted
+        match with the window's mean residual ``r = mean_j (z_j - m(y_j))`` at the
+        matched points, variance ``R = L s^2 / n`` (``s^2`` the residual variance
+        floor of the covariance, n the finite samples; the factor L because
+        consecutive windows share L - 1 samples). The levels use the window's own
+        estimate (as "mean") fused with the carried one: ``b = (b_w / R_w +
+        b_hat / P) / (1 / R_w + 1 / P)``, ``R_w = sigma_m^2 / n``.
+    bias_sigma0_mgal, bias_process_sigma_mgal : float
+        Prior sigma and random walk per sample of the "state" bias [mGal].
     kappa, search_radius_m, min_radius_m, max_radius_m :
         Guard radius, as TERCOM's search radius [-], [m].
     max_iterations : int
@@ -281,9 +292,12 @@ class IccpConfig(MatcherConfig):
     weighting: str = "uniform"
     rotation: bool = True
     measurement_sigma_mgal: float = math.sqrt(0.5**2 + 1.0**2)
+    bias_sigma0_mgal: float = 10.0
+    bias_process_sigma_mgal: float = 0.05
 
     def __post_init__(self):
         _check_common(self)
+        BiasEstimator(self.bias_sigma0_mgal, self.bias_process_sigma_mgal)  # validates both
         if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
             raise ValueError(f"max_iterations must be an integer >= 1, got {self.max_iterations!r}")
         if not self.tolerance_m > 0:
@@ -331,12 +345,29 @@ class Iccp(Matcher):
                    matched=matched, diagnostics=base)
 
     def _levels(self, Y, z, gmin):
-        """Contour levels ``z - b`` [mGal] (``b`` = 0 unless ``bias = "mean"``)."""
-        if self.config.bias != "mean":
+        """Contour levels ``z - b`` [mGal] (``b`` = 0 for ``bias = "none"``)."""
+        cfg = self.config
+        if cfg.bias == "none":
             return z
-        return z - datum_estimate(self._map, Y, z, min_gradient=gmin)
+        b_w = datum_estimate(self._map, Y, z, min_gradient=gmin)
+        if cfg.bias == "mean":
+            return z - b_w
+        n = max(int(np.isfinite(z).sum()), 1)
+        info_w, info_p = n / cfg.measurement_sigma_mgal**2, 1.0 / self._bias.P
+        return z - (b_w * info_w + self._bias.b * info_p) / (info_w + info_p)
 
     def _advance(self, sample: MatchingSample, *, first: bool) -> Fix:
+        if first:
+            cfg = self.config
+            self._bias = BiasEstimator(cfg.bias_sigma0_mgal, cfg.bias_process_sigma_mgal) if cfg.bias == "state" else None
+        elif self._bias is not None:
+            self._bias.predict()
+        fix = self._advance_position(sample, first=first)
+        if self._bias is not None:
+            fix.diagnostics.update(self._bias.diagnostics())
+        return fix
+
+    def _advance_position(self, sample: MatchingSample, *, first: bool) -> Fix:
         cfg = self.config
         sample = sanitized(sample, self._P)
         ds = np.zeros(2) if first else np.asarray(sample.delta_s, dtype=float)
@@ -387,7 +418,8 @@ class Iccp(Matcher):
         m_y, g_y = self._map.value_and_gradient(Y)
         res = z - m_y
         fin = np.isfinite(res)
-        if cfg.bias == "mean" and fin.any():
+        raw_mean = float(res[fin].mean()) if fin.any() else float("nan")
+        if cfg.bias in ("mean", "state") and fin.any():
             res = res - res[fin].mean()
         diag.update(
             on_map=True,
@@ -407,6 +439,8 @@ class Iccp(Matcher):
         diag.update(updated=True, shift_e_m=float(shift[0]), shift_n_m=float(shift[1]))
         gv = np.where((fin & np.all(np.isfinite(g_y), axis=1))[:, None], g_y, 0.0)
         s2 = max(cfg.measurement_sigma_mgal**2, float(np.mean(res[fin] ** 2)) if fin.any() else 0.0)
+        if self._bias is not None and fin.any():
+            self._bias.update(raw_mean, cfg.window * s2 / int(fin.sum()))
         P = endpoint_covariance(Y, gv, s2, P_ins, rotation=cfg.rotation)
         P = P + window_lag_factor(self._window.count) * np.asarray(sample.Q_step, dtype=float)
         if np.all(np.isfinite(P)):

@@ -86,6 +86,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gravnav.conventions import KNOT
+from gravnav.matchers.bias import BIAS_MODES, BiasEstimator
 from gravnav.matchers.base import Fix, Matcher, MatcherConfig
 from gravnav.matchers.registry import register
 from gravnav.matchers.resampling import RESAMPLERS, get_resampler, log_sum_exp
@@ -154,8 +155,19 @@ class ParticleFilterConfig(MatcherConfig):
         All pyramid scales (S = 3) instead of the finest only.
     physics : bool
         Step 3 (jump limit) and the D_p term.
-    bias : {"none", "mean"}
-        "mean" removes the window mean of ``z - m`` per particle before D_g.
+    bias : {"none", "mean", "state"}
+        Datum offset (ALGORITHM.md §9): "mean" removes the window mean of ``z - m``
+        per particle before D_g; "state" carries an estimate ``b ~ N(b_hat, P)``
+        (``bias.py``) as a prior on each particle's window offset ``r_i = mean_j
+        (z_j - m_ij)``: ``D_g = D_g,centered + (r_i - b_hat)^2 / (1 + n P /
+        sigma_g^2)`` (mean removal while P is large, a known offset once it is
+        small), with b updated after each sample with
+        the weighted mean residual of the particles at the current sample,
+        ``r = sum_i w_i (z_k - m(p_i))``, variance ``R = sigma_g^2 + sum_i w_i
+        (z_k - m(p_i) - r)^2`` (the cloud's spread carries the position
+        uncertainty).
+    bias_sigma0_mgal, bias_process_sigma_mgal : float
+        Prior sigma and random walk per sample of the "state" bias [mGal].
     """
 
     n_particles: int = 200
@@ -176,6 +188,8 @@ class ParticleFilterConfig(MatcherConfig):
     multiscale: bool = True
     physics: bool = True
     bias: str = "none"
+    bias_sigma0_mgal: float = 10.0
+    bias_process_sigma_mgal: float = 0.05
 
     def __post_init__(self):
         def need(ok, field, what):
@@ -205,7 +219,8 @@ class ParticleFilterConfig(MatcherConfig):
         need(self.resampler in RESAMPLERS, "resampler", f"one of {sorted(RESAMPLERS)}")
         for f in ("suitability", "multiscale", "physics"):
             need(isinstance(getattr(self, f), (bool, np.bool_)), f, "a bool")
-        need(self.bias in ("none", "mean"), "bias", "'none' or 'mean'")
+        need(self.bias in BIAS_MODES, "bias", f"one of {BIAS_MODES}")
+        BiasEstimator(self.bias_sigma0_mgal, self.bias_process_sigma_mgal)  # validates both
         if isinstance(self.beta, str):
             need(self.beta == "adaptive", "beta", "'adaptive' or a sequence of weights")
         else:
@@ -458,6 +473,37 @@ class ParticleFilter(Matcher):
     # ----------------------------------------------------------------- steps
     def reset(self, sample: MatchingSample) -> Fix:
         cfg = self.config
+        self._bias = BiasEstimator(cfg.bias_sigma0_mgal, cfg.bias_process_sigma_mgal) if cfg.bias == "state" else None
+        self._mean_bias = math.nan
+        return self._with_bias(self._reset(sample), sample)
+
+    def step(self, sample: MatchingSample) -> Fix:
+        if not self._ready:
+            return self.reset(sample)
+        if self._bias is not None:
+            self._bias.predict()
+        return self._with_bias(self._step(sample), sample)
+
+    def _with_bias(self, fix: Fix, sample: MatchingSample) -> Fix:
+        """Update the "state" bias with this sample and report the bias estimate in the diagnostics."""
+        if self._bias is not None:
+            z = float(sample.z)
+            m = self._mv[self._S - 1][(self._n_seen - 1) % self.config.window]
+            fin = np.isfinite(m)
+            if math.isfinite(z) and fin.any():
+                w = np.exp(self._log_w[fin])
+                w = w / w.sum()
+                r = z - m[fin]
+                r_bar = float(w @ r)
+                spread = float(w @ (r - r_bar) ** 2)
+                self._bias.update(r_bar, self.config.sigma_g_mgal**2 + spread)
+            fix.diagnostics.update(self._bias.diagnostics())
+        elif self.config.bias == "mean" and math.isfinite(self._mean_bias):
+            fix.diagnostics["bias_mgal"] = self._mean_bias
+        return fix
+
+    def _reset(self, sample: MatchingSample) -> Fix:
+        cfg = self.config
         N, L = cfg.n_particles, cfg.window
         p_ins = np.asarray(sample.p_ins, dtype=float)
         P = np.asarray(sample.P_ins, dtype=float)
@@ -481,9 +527,7 @@ class ParticleFilter(Matcher):
         self._ready = True
         return self._ins_fix(sample, R_k, A_bar, 0)
 
-    def step(self, sample: MatchingSample) -> Fix:
-        if not self._ready:
-            return self.reset(sample)
+    def _step(self, sample: MatchingSample) -> Fix:
         cfg = self.config
         N, L = cfg.n_particles, cfg.window
         c = self._n_seen
@@ -683,9 +727,15 @@ class ParticleFilter(Matcher):
                 miss = m[~fr]
                 sq = sq - np.einsum("ij,ij->j", miss, miss)
             Dg = (z0 @ z0 - 2.0 * cross + sq) / nfs
+            if cfg.bias == "state":  # the carried offset as a prior on the window offset of each particle
+                rbar = z0.sum() / nfs - (fr.astype(float) @ m) / nfs
+                shrink = 1.0 + nfs * self._bias.P / cfg.sigma_g_mgal**2
+                Dg = Dg - rbar**2 + (rbar - self._bias.b) ** 2 / shrink
             if cfg.bias == "mean":
                 mbar = (fr.astype(float) @ m) / nfs
                 Dg = Dg - (z0.sum() / nfs - mbar) ** 2
+                if s == self._S - 1:  # reported: the window offset at the prior-weighted particles
+                    self._mean_bias = float(z0.sum() / nfs - np.exp(self._log_w) @ np.nan_to_num(mbar))
             Dg = np.maximum(Dg, 0.0)  # rounding; NaN (off-map) propagates
             if cfg.physics and cfg.lambda_p > 0:
                 dz = zc[-1] - zc[-2]

@@ -68,12 +68,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from gravnav.matchers.bias import BIAS_MODES, BiasEstimator
 from gravnav.matchers.base import Fix, Matcher, MatcherConfig
 from gravnav.matchers.registry import register
 from gravnav.sampling import MatchingSample
 
 _COSTS = ("msd", "mad", "cor")
-_BIASES = ("none", "mean")
+_BIASES = BIAS_MODES
 
 
 def finest_map(maps):
@@ -130,7 +131,7 @@ def window_costs(m_values: np.ndarray, z: np.ndarray, *, mean_removal: bool):
     Returns
     -------
     dict of ndarray, shape (n_offsets,)
-        ``n_valid`` [-], ``msd`` [mGal^2], ``mad`` [mGal], ``msd_centered``
+        ``n_valid`` [-], ``mean_residual`` [mGal] (mean of z - m), ``msd`` [mGal^2], ``mad`` [mGal], ``msd_centered``
         [mGal^2] (always mean-removed), ``rho`` [-] (normalized correlation, NaN
         when either sequence is constant). Statistics are NaN where n_valid = 0.
     """
@@ -158,7 +159,8 @@ def window_costs(m_values: np.ndarray, z: np.ndarray, *, mean_removal: bool):
     for a in (msd, mad, msd_c):
         a[empty] = np.nan
     rho[empty] = np.nan
-    return {"n_valid": nv, "msd": msd, "mad": mad, "msd_centered": msd_c, "rho": rho}
+    dbar = np.where(empty, np.nan, dbar)
+    return {"n_valid": nv, "msd": msd, "mad": mad, "msd_centered": msd_c, "rho": rho, "mean_residual": dbar}
 
 
 def window_lag_factor(n: int) -> float:
@@ -261,10 +263,18 @@ class TercomConfig(MatcherConfig):
         L, matching samples per window [-]; matching starts once L exist.
     cost : {"msd", "mad", "cor"}
         Mean squared difference, mean absolute difference, or normalized correlation.
-    bias : {"none", "mean"}
-        "mean" removes the window mean of z - m before the cost (datum offset).
+    bias : {"none", "mean", "state"}
+        Datum offset (ALGORITHM.md §9): "mean" removes the window mean of z - m
+        before the cost; "state" subtracts a carried estimate b (``bias.py``),
+        updated after each match with the window's mean residual at the match,
+        ``r = mean_j (z_j - m(w_j + o*))``, variance ``R = L sigma_m^2 / n_ind``
+        (``sigma_m = measurement_sigma_mgal``, ``n_ind = min(n_valid,
+        independent_samples)``; the factor L because consecutive windows share
+        L - 1 samples, so each sample informs b once in total).
     mean_removal : bool
         Same as ``bias="mean"`` (either switches it on).
+    bias_sigma0_mgal, bias_process_sigma_mgal : float
+        Prior sigma and random walk per sample of the "state" bias [mGal].
     kappa : float
         Search radius in standard deviations of P_INS [-].
     search_radius_m : float or None
@@ -311,9 +321,14 @@ class TercomConfig(MatcherConfig):
     measurement_sigma_mgal: float = math.sqrt(0.5**2 + 1.0**2)
     covariance: str = "boltzmann"
     independent_samples: float | None = 10.0
+    bias_sigma0_mgal: float = 10.0
+    bias_process_sigma_mgal: float = 0.05
 
     def __post_init__(self):
         _check_common(self)
+        if self.bias == "state" and self.mean_removal:
+            raise ValueError("mean_removal must be False with bias='state' (pick one bias handling)")
+        BiasEstimator(self.bias_sigma0_mgal, self.bias_process_sigma_mgal)  # validates both
         if self.cost not in _COSTS:
             raise ValueError(f"cost must be one of {_COSTS}, got {self.cost!r}")
         if not isinstance(self.mean_removal, bool):
@@ -363,11 +378,23 @@ class Tercom(Matcher):
             c = 1.0 - stats["rho"]
         return c
 
+    def _n_independent(self, n_valid):
+        cfg = self.config
+        nv = np.asarray(n_valid, dtype=float)
+        return nv if cfg.independent_samples is None else np.minimum(nv, float(cfg.independent_samples))
+
     def _evaluate(self, W, z, offsets, n_needed):
         """Ranking cost (inf where invalid) and the statistics for ``offsets`` (n, 2)."""
+        cfg = self.config
         pts = W[None, :, :] + offsets[:, None, :]
         m = self._map.interp(pts)
-        stats = window_costs(m, z, mean_removal=self.config.removes_mean)
+        stats = window_costs(m, z, mean_removal=cfg.removes_mean or self._bias is not None)
+        if self._bias is not None:  # the carried offset as a prior on the window's offset
+            shrink = 1.0 + self._n_independent(stats["n_valid"]) * self._bias.P / cfg.measurement_sigma_mgal**2
+            pen = (stats["mean_residual"] - self._bias.b) ** 2 / shrink
+            stats["penalty"] = pen
+            stats["msd"] = stats["msd"] + pen
+            stats["mad"] = stats["mad"] + np.sqrt(pen)
         c = self._ranking(stats)
         ok = (stats["n_valid"] >= n_needed) & np.isfinite(c)
         return np.where(ok, c, np.inf), ok, stats
@@ -391,14 +418,34 @@ class Tercom(Matcher):
         self._p = np.array(sample.p_ins, dtype=float)
         self._P = (self.config.max_radius_m / self.config.kappa) ** 2 * np.eye(2)
         self._has_match = False
+        cfg = self.config
+        self._bias = BiasEstimator(cfg.bias_sigma0_mgal, cfg.bias_process_sigma_mgal) if cfg.bias == "state" else None
         return self._advance(sample, first=True)
 
     def step(self, sample: MatchingSample) -> Fix:
         return self._advance(sample, first=False)
 
     def _advance(self, sample: MatchingSample, *, first: bool) -> Fix:
+        fix = self._advance_position(sample, first=first)
+        if self._bias is not None:
+            fix.diagnostics.update(self._bias.diagnostics())
+        return fix
+
+    def _update_bias(self, W, z, best, n_valid) -> None:
+        """The "state" bias from the window's mean residual at the match (module docstring)."""
+        cfg = self.config
+        r = z - self._map.interp(W + best)
+        fin = np.isfinite(r)
+        if not fin.any():
+            return
+        n_ind = float(self._n_independent(fin.sum()))
+        self._bias.update(float(r[fin].mean()), cfg.window * cfg.measurement_sigma_mgal**2 / n_ind)
+
+    def _advance_position(self, sample: MatchingSample, *, first: bool) -> Fix:
         cfg = self.config
         sample = sanitized(sample, self._P)
+        if self._bias is not None and not first:
+            self._bias.predict()
         ds = np.zeros(2) if first else np.asarray(sample.delta_s, dtype=float)
         if not np.all(np.isfinite(ds)):
             ds = np.zeros(2)
@@ -461,11 +508,14 @@ class Tercom(Matcher):
 
         self._p = self._p + best
         self._has_match = True
+        if self._bias is not None:
+            self._update_bias(W, z, best, stats_c["n_valid"])
         if cfg.covariance == "boltzmann":
-            e = stats_c["msd_centered"] if (cfg.removes_mean or cfg.cost == "cor") else stats_c["msd"]
-            nv = stats_c["n_valid"].astype(float)
-            if cfg.independent_samples is not None:
-                nv = np.minimum(nv, float(cfg.independent_samples))
+            if self._bias is not None:
+                e = stats_c["msd_centered"] + stats_c["penalty"]
+            else:
+                e = stats_c["msd_centered"] if (cfg.removes_mean or cfg.cost == "cor") else stats_c["msd"]
+            nv = self._n_independent(stats_c["n_valid"])
             logw = np.where(ok_c, -nv * e / (2.0 * cfg.measurement_sigma_mgal**2), -np.inf)
             w = np.exp(logw - logw.max())
             w /= w.sum()
