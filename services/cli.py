@@ -88,7 +88,7 @@ def cmd_scenario(args) -> int:
 def run_experiment(preset: str, *, seeds: int | None, seed0: int | None, out: Path, matchers=None, overrides=None,
                    workers=None, quiet=False) -> dict:
     from gravnav.experiment.plan import load_experiment
-    from gravnav.experiment.report import write_report
+    from gravnav.experiment.report import write_run_report
     from gravnav.experiment.results import build_results, write_results
     from gravnav.experiment.runner import run_tasks
 
@@ -105,13 +105,7 @@ def run_experiment(preset: str, *, seeds: int | None, seed0: int | None, out: Pa
     results = build_results(exp, results_raw, seeds=seed_list)
     results["wall_s"] = round(time.perf_counter() - t0, 2)
     write_results(out, results, results_raw)
-    write_report(out, results)
-    try:
-        from gravnav.plots import plot_run
-
-        plot_run(out, results)
-    except ImportError:
-        pass
+    write_run_report(out, results)  # figures (with matplotlib), report.md, report.html
     if not quiet:
         print_table(results)
         print(f"\nwrote {out / 'results.json'} and {out / 'report.md'} ({results['wall_s']:.1f} s)")

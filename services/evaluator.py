@@ -13,7 +13,7 @@ its fixes (or ``--finish-timeout`` passes after ``end_of_stream``), it writes in
   section: message counts and sequence gaps per stream, malformed drops, per
   matcher ``message_gaps`` and the end-to-end latency from the gravity sample to
   the fix (median, p99 [ms]);
-* ``tracks/<scenario>-seed<k>.npz``, ``report.md`` and the error plot,
+* ``tracks/<scenario>-seed<k>.npz``, ``report.md``, ``report.html`` and the plots,
 
 and publishes a ``done`` status naming the results file.
 
@@ -164,7 +164,7 @@ def bus_section(rt: ServiceRuntime, book: FixBook, labels: list[str], wall_s: fl
 def write_run(out: Path, info: RunInfo, world, samples, book: FixBook, labels: list[str], bus: dict) -> dict:
     """Score every matcher, write results.json, tracks, report and plot into ``out``; return the results."""
     from gravnav.experiment.plan import Experiment, ExperimentRun
-    from gravnav.experiment.report import write_report
+    from gravnav.experiment.report import write_run_report
     from gravnav.experiment.results import build_results, write_results
     from gravnav.experiment.runner import Case, assemble_task
 
@@ -196,13 +196,7 @@ def write_run(out: Path, info: RunInfo, world, samples, book: FixBook, labels: l
         for seed_row in row.get("per_seed", []):
             seed_row["fixes"] = row["fixes"]
     write_results(out, results, [task])
-    write_report(out, results)
-    try:
-        from gravnav.plots import plot_run
-
-        plot_run(out, results)
-    except ImportError:  # matplotlib is an optional extra
-        pass
+    write_run_report(out, results)  # figures (with matplotlib), report.md, report.html
     return results
 
 

@@ -106,6 +106,9 @@ class BenchPlan:
         Child name (``router``, ``map``, ``simulator``, ``evaluator``, ``recorder``,
         ``matcher-<label>``) -> argv prefix to run it under, e.g. ``["ip", "netns",
         "exec", "hostB"]`` to put one matcher in another network namespace.
+    foxglove : bool
+        Start the recorder with ``--foxglove``: the session file also gets the
+        Foxglove JSON channels (positions, fixes, the map as a grid).
     """
 
     run_id: str
@@ -120,6 +123,7 @@ class BenchPlan:
     router_listen: str | None = None
     wrap: dict[str, list[str]] = field(default_factory=dict)
     remote: list[str] = field(default_factory=list)
+    foxglove: bool = False
 
 
 class Bench:
@@ -183,7 +187,8 @@ class Bench:
         self.spawn(p.source[0].rsplit(".", 1)[-1], p.source[0].rsplit(".", 1)[-1], self._module(p.source[0], [*run, *p.source[1:], *z]))
         self.spawn("evaluator", "evaluator", self._module("services.evaluator", [*run, "--out", str(p.out),
                                                                                "--matchers", ",".join(self.all_labels), *z]))
-        self.spawn("recorder", "recorder", self._module("services.recorder", [*run, "--out", str(p.out / "session.mcap"), *z]))
+        foxglove = ["--foxglove"] if p.foxglove else []
+        self.spawn("recorder", "recorder", self._module("services.recorder", [*run, "--out", str(p.out / "session.mcap"), *foxglove, *z]))
         for label in p.labels:
             self.spawn(f"matcher-{label}", "matcher", self._module("services.matcher", [*run, "--matcher", label, *z]))
         for label, template in p.external.items():
@@ -293,6 +298,9 @@ class Bench:
             "exit_codes": exit_codes,
         }
         path.write_text(json.dumps(results, indent=2) + "\n")
+        from gravnav.experiment.report import write_report
+
+        write_report(p.out, results)  # again, now with the launcher's figures (the plots are already there)
         return results
 
     def _on_metrics(self, msg: Metrics) -> None:

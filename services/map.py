@@ -303,6 +303,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m services.map",
         description="gravnav map service: serves the reference maps of scenarios on gravnav/map/<map>/{info,tile,point}.",
+        epilog="example:\n  gravnav serve map --preset paper-sim --mode client --connect tcp/127.0.0.1:7447",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument(
         "--preset",

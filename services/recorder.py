@@ -13,6 +13,17 @@ reliable BLOCK publishers the back-pressure reaches the source). The writer
 flushes finished chunks at least every ``--flush-interval`` seconds, so a killed
 recorder leaves a prefix that ``gravnav mcap recover`` turns into a valid file.
 
+With ``--foxglove`` the file also gets the Foxglove views of the run
+(``services/foxglove.py``): JSON LocationFix / PosesInFrame channels of truth, INS
+and every matcher's fixes, and the map and its suitability as two ``foxglove.Grid``
+messages. For them the recorder, once subscribed and before it announces, asks
+the source for the run description and the map service for the run's map
+(within ``--foxglove-timeout`` seconds); without a run description or a map it
+logs why and records PosesInFrame channels only, and a map without geographic
+frame (the synthetic presets) gives no LocationFix channels. The grids are queued
+ahead of every message that arrives after that point; a message whose position is
+not finite is counted in ``foxglove_skipped``.
+
 The liveliness token is declared once the subscriber is. The recorder stops on
 SIGTERM / SIGINT, or ``--grace`` seconds after a ``shutdown`` control on
 ``gravnav/<run>/control`` (to let in-flight messages land); it then closes the
@@ -23,7 +34,7 @@ the zenoh session not opened; 2 for bad arguments, with a one-line error).
 
 Command line::
 
-    python -m services.recorder --run RUN --out session.mcap --connect tcp/127.0.0.1:7447
+    python -m services.recorder --run RUN --out session.mcap --connect tcp/127.0.0.1:7447 [--foxglove]
 """
 
 from __future__ import annotations
@@ -36,6 +47,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import zenoh
 
@@ -44,6 +56,7 @@ from messages.codec import decode
 from messages.sequence import SequenceTracker
 from messages.types import MESSAGE_BY_KIND, Control, ServiceStatus
 from services.common import ServiceRuntime, add_zenoh_args, log_event, setup_logging, zenoh_config_from_args
+from services.foxglove import FoxgloveConverter, FoxgloveRecord, map_records, schema_bytes
 from services.mcap_io import DEFAULT_CHUNK_SIZE, McapSessionWriter
 
 SERVICE = "recorder"
@@ -55,8 +68,18 @@ DEFAULT_QUEUE_SIZE = 10_000
 DEFAULT_FLUSH_INTERVAL_S = 1.0
 #: Time left to the final status to leave the session before it closes [s].
 STATUS_LINGER_S = 0.2
+#: Default wait for the run description and the map with ``--foxglove`` [s].
+DEFAULT_FOXGLOVE_TIMEOUT_S = 60.0
 
 _STOP = object()
+
+
+class _FoxgloveStart(NamedTuple):
+    """Queue item: convert every later message with ``converter``; write ``records`` first."""
+
+    converter: FoxgloveConverter
+    records: list[FoxgloveRecord]
+    enqueued_ns: int
 
 
 class Recorder:
@@ -91,6 +114,8 @@ class Recorder:
         self._accepting = True
         self._eos: list[Control] = []
         self.queue_high_water = 0
+        self.foxglove: FoxgloveConverter | None = None  # set by the writer thread at the _FoxgloveStart item
+        self.foxglove_counts: dict[str, int] | None = None
 
     def start(self) -> None:
         self._thread.start()
@@ -109,15 +134,57 @@ class Recorder:
                     self._eos.append(msg)
                 elif msg.command == "shutdown" and key == self.control_key:
                     self.shutdown_seen.set()
-        self._queue.put((key, data, msg.KIND, recv_ns, msg.stamp_ns, msg.seq))  # blocks when full: never drops
+        self._queue.put((key, data, msg, recv_ns))  # blocks when full: never drops
         depth = self._queue.qsize()
         if depth > self.queue_high_water:
             self.queue_high_water = depth
 
+    def start_foxglove(self, converter: FoxgloveConverter, records: list[FoxgloveRecord]) -> None:
+        """Write ``records`` (the grids) next, and the Foxglove views of every message queued after them."""
+        with self._lock:
+            self.foxglove_counts = {"written": 0, "skipped": 0, "grids": len(records)}
+        self._queue.put(_FoxgloveStart(converter, list(records), time.time_ns()))
+
     # -- writer thread
+    def _write_message(self, key: str, data: bytes, msg, log_ns: int) -> None:
+        self.writer.write(key, data, msg.KIND, log_ns, msg.stamp_ns, msg.seq)
+        with self._lock:
+            self.counts[msg.KIND] = self.counts.get(msg.KIND, 0) + 1
+        if self.foxglove is not None:
+            self._write_foxglove(self._convert(msg), log_ns, msg.stamp_ns, msg.seq)
+
+    def _write_foxglove(self, records: list[FoxgloveRecord], log_ns: int, publish_ns: int, seq: int) -> None:
+        for rec in records:
+            self.writer.write_json(rec.topic, rec.schema, schema_bytes(rec.schema), rec.data, log_ns, publish_ns, seq)
+        with self._lock:
+            self.foxglove_counts["written"] += len(records)
+
+    def _convert(self, msg) -> list[FoxgloveRecord]:
+        """The Foxglove records of ``msg``; a message that cannot be converted is counted, never fatal."""
+        try:
+            return self.foxglove.convert(msg)
+        except Exception as exc:  # ValueError: a NaN position or a negative t_ns; anything else: a bug
+            with self._lock:
+                skipped = self.foxglove_counts["skipped"] = self.foxglove_counts["skipped"] + 1
+            if skipped == 1 or not isinstance(exc, ValueError):
+                log_event(self.log, "foxglove_skipped", logging.WARNING, kind=msg.KIND, seq=msg.seq, error=repr(exc)[:200])
+            return []
+
+    def _guarded(self, write, *args) -> bool:
+        """``write(*args)`` unless the file already failed; True when it was written."""
+        if self.write_error is not None:
+            return False
+        try:
+            write(*args)
+            return True
+        except Exception as exc:  # disk full, ...: keep draining so callbacks never block forever
+            self.write_error = repr(exc)[:200]
+            log_event(self.log, "write_error", logging.ERROR, error=self.write_error)
+            return False
+
     def _drain(self) -> None:
         last_flush = time.monotonic()
-        last_log_ns = 0
+        last_log_ns = 0  # log times never go back in write order, so log-time order is arrival order
         dirty = False
         while True:
             try:
@@ -126,24 +193,16 @@ class Recorder:
                 item = None
             if item is _STOP:
                 return
-            if item is not None and self.write_error is None:
-                key, data, kind, recv_ns, stamp_ns, seq = item
-                # log times never go back in write order, so log-time order is arrival order
+            if isinstance(item, _FoxgloveStart):
+                self.foxglove = item.converter
+                last_log_ns = max(item.enqueued_ns, last_log_ns)
+                dirty |= self._guarded(self._write_foxglove, item.records, last_log_ns, last_log_ns, 0)
+            elif item is not None:
+                key, data, msg, recv_ns = item
                 last_log_ns = max(recv_ns, last_log_ns)
-                try:
-                    self.writer.write(key, data, kind, last_log_ns, stamp_ns, seq)
-                    with self._lock:
-                        self.counts[kind] = self.counts.get(kind, 0) + 1
-                    dirty = True
-                except Exception as exc:  # disk full, ...: keep draining so callbacks never block forever
-                    self.write_error = repr(exc)[:200]
-                    log_event(self.log, "write_error", logging.ERROR, error=self.write_error)
-            if dirty and time.monotonic() - last_flush >= self.flush_interval_s and self.write_error is None:
-                try:
-                    self.writer.flush()
-                except Exception as exc:
-                    self.write_error = repr(exc)[:200]
-                    log_event(self.log, "write_error", logging.ERROR, error=self.write_error)
+                dirty |= self._guarded(self._write_message, key, data, msg, last_log_ns)
+            if dirty and time.monotonic() - last_flush >= self.flush_interval_s:
+                self._guarded(self.writer.flush)
                 last_flush, dirty = time.monotonic(), False
 
     def stop(self, timeout_s: float = 30.0) -> None:
@@ -177,14 +236,74 @@ class Recorder:
             out["late"] = tracker.late
             out["duplicates"] = tracker.duplicates
             out["queue_high_water"] = self.queue_high_water
+            if self.foxglove_counts is not None:
+                out.update({f"foxglove_{k}": n for k, n in self.foxglove_counts.items()})
         if self.write_error:
             out["write_error"] = self.write_error
         return out
 
 
+def _retry_until(attempt, deadline: float, stop: threading.Event, retry_on: tuple[type[BaseException], ...]):
+    """``attempt(timeout_s)`` in slices of at most 1 s until it returns, ``deadline`` passes or ``stop`` is set.
+
+    Raises the last ``retry_on`` error once out of time (or stopped).
+    """
+    while True:
+        try:
+            return attempt(min(1.0, max(deadline - time.monotonic(), 0.05)))
+        except retry_on:
+            if stop.is_set() or time.monotonic() >= deadline:
+                raise
+
+
+def prepare_foxglove(
+    session: zenoh.Session, run: str, timeout_s: float, log: logging.Logger, stop: threading.Event
+) -> tuple[FoxgloveConverter, list[FoxgloveRecord]]:
+    """The converter and the grid records of ``run``: its run description, then its map, within ``timeout_s`` [s].
+
+    Whatever is missing is logged (one ``foxglove_*`` event) and left out: without
+    a run description or a map, PosesInFrame only and no grids; with a map lacking
+    a geographic frame, no LocationFix. Setting ``stop`` ends the waits early.
+    """
+    from services.map_client import MapQueryError, fetch_map_info, fetch_multiscale_map
+    from services.run_context import fetch_run_info, map_name_for, scenario_from_run_info
+
+    deadline = time.monotonic() + timeout_s
+    poses_only = FoxgloveConverter(frame=None)
+    try:
+        info = _retry_until(lambda t: fetch_run_info(session, run, timeout_s=t), deadline, stop, (TimeoutError,))
+    except TimeoutError as exc:
+        log_event(log, "foxglove_no_run_info", logging.WARNING, run=run, error=str(exc)[:200], writing="PosesInFrame only")
+        return poses_only, []
+    try:
+        map_name = map_name_for(scenario_from_run_info(info).map)
+    except (ValueError, TypeError, KeyError) as exc:  # a config_json the library cannot rebuild
+        log_event(log, "foxglove_bad_run_info", logging.WARNING, run=run, error=str(exc)[:200], writing="PosesInFrame only")
+        return poses_only, []
+    try:
+        # wait for the map service in short slices (interruptible), then fetch the whole map
+        _retry_until(lambda t: fetch_map_info(session, map_name, timeout_s=t), deadline, stop, (MapQueryError,))
+        maps = fetch_multiscale_map(session, map_name, timeout_s=max(deadline - time.monotonic(), 1.0))
+    except MapQueryError as exc:
+        log_event(log, "foxglove_no_map", logging.WARNING, map=map_name, error=str(exc)[:200], writing="PosesInFrame only")
+        return poses_only, []
+    frame = maps.finest.frame
+    records = map_records(maps)
+    if frame is None:
+        log_event(
+            log, "foxglove_no_geographic_frame", logging.WARNING, map=map_name,
+            writing="PosesInFrame and Grid only (LocationFix needs a geographic map)",
+        )
+    else:
+        log_event(log, "foxglove_ready", map=map_name, lon0=frame.lon0, lat0=frame.lat0, shape="x".join(map(str, maps.finest.shape)))
+    return FoxgloveConverter(frame), records
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python -m services.recorder", description="Record every message of a gravnav run into an MCAP file."
+        prog="python -m services.recorder", description="Record every message of a gravnav run into an MCAP file.",
+        epilog="example:\n  gravnav serve recorder --run RUN --out runs/RUN/session.mcap --mode client --connect tcp/127.0.0.1:7447",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--run", required=True, help="run id to record (gravnav/<run>/**)")
     parser.add_argument("--out", required=True, type=Path, help="output MCAP file (overwritten)")
@@ -195,6 +314,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--flush-interval", type=float, default=DEFAULT_FLUSH_INTERVAL_S, help=f"longest time between file flushes [s] (default {DEFAULT_FLUSH_INTERVAL_S})"
     )
     parser.add_argument("--chunk-size", type=int, default=DEFAULT_CHUNK_SIZE, help=f"MCAP chunk size [bytes] (default {DEFAULT_CHUNK_SIZE})")
+    parser.add_argument(
+        "--foxglove", action="store_true", help="also write Foxglove JSON channels: LocationFix, PosesInFrame, the map as Grid"
+    )
+    parser.add_argument(
+        "--foxglove-timeout", type=float, default=DEFAULT_FOXGLOVE_TIMEOUT_S,
+        help=f"with --foxglove: wait this long for the run description and the map [s] (default {DEFAULT_FOXGLOVE_TIMEOUT_S:g})",
+    )
     parser.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
     add_zenoh_args(parser)
     return parser
@@ -210,6 +336,7 @@ def _check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> No
         ("--queue-size", args.queue_size, args.queue_size > 0),
         ("--flush-interval", args.flush_interval, args.flush_interval > 0),
         ("--chunk-size", args.chunk_size, args.chunk_size > 0),
+        ("--foxglove-timeout", args.foxglove_timeout, args.foxglove_timeout > 0),
     ):
         if not ok:
             parser.error(f"{name} must be {'>= 0' if name == '--grace' else '> 0'}, got {value}")
@@ -252,6 +379,8 @@ def main(argv: list[str] | None = None) -> int:
         try:
             status_pub = rt.publisher(keys.status(run, SERVICE))
             sub = rt.subscribe(keys.everything(run), recorder.on_payload, raw=True)
+            if args.foxglove:
+                recorder.start_foxglove(*prepare_foxglove(rt.session, run, args.foxglove_timeout, log, rt.stop_requested))
             rt.announce()
             log_event(log, "recording", run=run, out=str(args.out), key=keys.everything(run))
             while not rt.stop_requested.is_set() and not recorder.shutdown_seen.is_set():
@@ -295,7 +424,7 @@ def main(argv: list[str] | None = None) -> int:
             dropped_malformed=c["dropped_malformed"],
             gaps=recorder.tracker.gaps,
             duration_s=f"{time.monotonic() - t_start:.2f}",
-            **{k: v for k, v in detail.items() if k.startswith("count_")},
+            **{k: v for k, v in detail.items() if k.startswith(("count_", "foxglove_"))},
         )
         time.sleep(STATUS_LINGER_S)
     return 1 if recorder.write_error else 0

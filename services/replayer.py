@@ -113,7 +113,9 @@ def _decoded(rt: ServiceRuntime, items: list[tuple[str, bytes]]) -> Iterator[tup
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python -m services.replayer", description="Replay a recorded gravnav session (MCAP) under a new run id."
+        prog="python -m services.replayer", description="Replay a recorded gravnav session (MCAP) under a new run id.",
+        epilog="example:\n  gravnav serve replayer --run replay1 --mcap runs/bench/session.mcap --mode client --connect tcp/127.0.0.1:7447",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--run", required=True, help="run id of the replay (its keys gravnav/<run>/...)")
     parser.add_argument("--mcap", required=True, type=Path, help="session file written by the recorder")

@@ -29,6 +29,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m services.router",
         description=f"gravnav zenoh router (default listen {DEFAULT_LISTEN['router']}, multicast scouting off).",
+        epilog="example:\n  gravnav serve router --listen tcp/127.0.0.1:7447",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_zenoh_args(parser, default_mode="router")
     parser.add_argument("--id", dest="instance", default=None, help="instance id (default router-<pid>-<hex>)")

@@ -1,13 +1,48 @@
-"""``report.md``: the results table of every scenario beside the paper's figures (ALGORITHM.md §8, §10)."""
+"""The run report: ``report.md`` and a self-contained ``report.html`` beside ``results.json`` (ALGORITHM.md §8, §10).
+
+Per run: the run facts (run id, source, git revision, seeds), then per scenario its
+description, the table of every matcher beside the paper's reference figure and
+the full-state PCRLB, notes on the bound and on the paper's ordering, and the
+figures of :mod:`gravnav.plots`; the bus figures of a bench run (messages, gaps,
+latency); and the resolved config of every scenario as collapsed JSON.
+
+Both files are rendered from the same blocks (:mod:`gravnav.experiment.render`).
+``python -m gravnav.experiment.report RUN_DIR`` redraws the figures and rewrites
+both files from ``RUN_DIR/results.json`` and ``RUN_DIR/tracks/``.
+"""
 
 from __future__ import annotations
 
+import argparse
+import json
+import sys
 from pathlib import Path
 
+from gravnav.experiment.render import Block, Bullets, Details, Figure, Heading, Paragraph, Table, to_html, to_markdown
 from gravnav.experiment.results import PAPER_ABLATION, PAPER_REFERENCE
 
 #: The paper's ordering claim: PC-MAPF-GM < ICCP < TERCOM < INS in RMSE.
 PAPER_ORDER = ("pc-mapf-gm", "iccp", "tercom", "ins")
+
+#: Title and caption of each figure kind of :data:`gravnav.plots.FIGURE_KINDS`.
+FIGURE_TEXT = {
+    "tracks": ("Tracks over the gravity anomaly map",
+               "Gravity anomaly map (finest scale of the matcher's reference map) with the true track, the INS track "
+               "and every matcher's track, first seed (cf. the paper's Figures 2 and 6)."),
+    "error": ("Horizontal error versus matching sample",
+              "Horizontal error versus matching sample of every matcher with the full-state PCRLB (dashed); over several "
+              "seeds the per-sample RMS over the seeds, the quantity the bound bounds (cf. the paper's Figures 3 and 7)."),
+    "suitability": ("Suitability and search region",
+                    "Suitability of the finest scale with the true track and the region searched: the discs of the "
+                    "search radius the matcher reported, around the INS position of every matching sample; right, every "
+                    "recorded radius against the true INS error (the truth is inside the disc while the error is below "
+                    "the radius)."),
+    "ablation": ("Ablation",
+                 "Ablation (the paper's Table 4): RMSE and success rate of pf, pf+suit, pf+suit+ms and pc-mapf-gm with "
+                 "95% confidence intervals over the seeds, beside the paper's figures."),
+    "montecarlo": ("Monte Carlo spread",
+                   "Monte Carlo spread: RMSE of every seed per matcher, with the paper's figure and the full-state PCRLB."),
+}
 
 
 def _fmt(x, spec=".0f", none="–"):
@@ -15,11 +50,18 @@ def _fmt(x, spec=".0f", none="–"):
 
 
 def paper_reference_for(reference: str, scenario: str) -> dict:
+    """The paper's RMSE per matcher label [m] to put beside a scenario of a run with ``reference``."""
     if reference == "scenarios":
         return PAPER_REFERENCE.get(scenario, {})
     if reference == "ablation":
         return PAPER_REFERENCE["ablation"]
     return PAPER_REFERENCE.get(reference, PAPER_REFERENCE["simulation"]) if reference else {}
+
+
+def paper_source(reference: str) -> str:
+    """Where in the paper the reference figures of ``reference`` are reported."""
+    return {"ablation": "Table 4", "scenarios": "Table 5", "lake": "§4.2, the lake trial of Figure 7"}.get(
+        reference, "§4.1, the simulation of Figure 3")
 
 
 def ordering_note(matchers: dict, paper: dict) -> str:
@@ -39,92 +81,345 @@ def ordering_note(matchers: dict, paper: dict) -> str:
     )
 
 
-def scenario_section(name: str, sc: dict, reference: str, n_seeds: int) -> list[str]:
+# ------------------------------------------------------------------ sections
+def run_facts(results: dict) -> list[Block]:
+    """Title, description and the facts that identify the run."""
+    seeds = results["seeds"]
+    source = results.get("source", "experiment")
+    facts = [
+        f"run id: `{results['run_id']}`",
+        "source: " + ("distributed bench over zenoh (`gravnav bench`)" if source == "bench"
+                      else "offline experiment (`gravnav experiment`)"),
+        f"preset: `{results['preset']}`",
+        f"git revision: `{results.get('git_revision', 'unknown')}`",
+        f"created: {results.get('created', '?')}",
+        f"seed{'s' if len(seeds) > 1 else ''}: {', '.join(map(str, seeds))}" + (f" ({len(seeds)} seeds)" if len(seeds) > 1 else ""),
+    ]
+    if results.get("wall_s") is not None:
+        facts.append(f"wall time: {results['wall_s']:.1f} s")
+    facts.append("errors are scored at matching samples from the 60th on (the paper starts matching there); "
+                 "success = error within the scenario's success radius; figures are means over seeds unless marked.")
+    blocks: list[Block] = [Heading(1, f"gravnav run `{results['run_id']}` — {results['preset']}")]
+    if results.get("description"):
+        blocks.append(Paragraph(results["description"]))
+    blocks.append(Bullets(tuple(facts)))
+    return blocks
+
+
+def scenario_facts(name: str, sc: dict, n_seeds: int) -> str:
     cfg = sc["config"]
-    tr = cfg["trajectory"]
-    lines = [f"## Scenario `{name}`", ""]
-    lines.append(
-        f"Map `{cfg['map']['source'] if cfg['map']['source'] != 'synthetic' else 'synthetic ' + str(cfg['map']['synthetic'])}`; "
+    tr, m = cfg["trajectory"], cfg["map"]
+    text = (
+        f"Map `{m['source'] if m['source'] != 'synthetic' else 'synthetic ' + str(m['synthetic'])}`; "
         f"{tr['kind']} track, {tr['duration_h']:g} h at {tr['speed_kn']:g} kn; map error "
         f"{cfg['world']['map_error_sigma_mgal']:g} mGal correlated over {cfg['world']['map_error_correlation_m'] / 1000:g} km; "
-        f"gravimeter noise {cfg['gravimeter']['noise_mgal']:g} mGal; {n_seeds} seed(s)."
+        f"gravimeter noise {cfg['gravimeter']['noise_mgal']:g} mGal; success radius "
+        f"{cfg['experiment'].get('success_radius_m', 500.0):g} m; {n_seeds} seed{'s' if n_seeds != 1 else ''}."
     )
     if sc.get("gradient_rms_mgal_per_km") is not None:
-        lines.append(f"RMS map gradient along the true track: {sc['gradient_rms_mgal_per_km']:.2f} mGal/km.")
-    lines.append("")
-    paper = paper_reference_for(reference, name)
-    ins = sc["matchers"].get("ins", {}).get("rmse_m")
+        text += f" RMS map gradient along the true track: {sc['gradient_rms_mgal_per_km']:.2f} mGal/km."
+    return text
+
+
+def results_table(sc: dict, paper: dict, n_seeds: int) -> Table:
+    """Every matcher's row beside the paper's RMSE, and the full-state PCRLB as the last row.
+
+    The spread columns (std, 95% CI of the RMSE over seeds) appear with more than one seed.
+    """
+    rows_in = sc["matchers"]
+    ins = rows_in.get("ins", {}).get("rmse_m")
     bound = sc.get("pcrlb_rmse_m")
-    lines.append(
-        "| matcher | RMSE [m] | ±std | 95% CI | final [m] | p95 [m] | success | RMSE/INS | RMSE/PCRLB | ms/step (median, p95) | NEES | in 95% | diverged runs | paper RMSE [m] |"
-    )
-    lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for label, row in sc["matchers"].items():
-        s = row["summary"]["rmse_m"]
-        ci = f"{_fmt(s['ci95_low'])}–{_fmt(s['ci95_high'])}" if s.get("ci95_low") is not None else "–"
-        lines.append(
-            f"| {label} | {row['rmse_m']:.0f} | {_fmt(s.get('std'))} | {ci} | {row['final_m']:.0f} | {row['p95_m']:.0f} | "
-            f"{row['success_rate'] * 100:.1f}% | {_fmt(row['rmse_m'] / ins if ins else None, '.2f')} | "
-            f"{_fmt(row['rmse_m'] / bound if bound else None, '.2f')} | {row['step_ms_median']:.2f}, {row['step_ms_p95']:.2f} | "
-            f"{_fmt(row.get('nees_mean'), '.1f')} | {_fmt(row.get('inside_95') * 100 if row.get('inside_95') is not None else None, '.0f')}"
-            f"{'%' if row.get('inside_95') is not None else ''} | {row['diverged_runs']} | {_fmt(paper.get(label), '.2f')} |"
-        )
-    lines.append("")
+    has_nees = any(r.get("nees_mean") is not None for r in rows_in.values())
+    has_gaps = any("message_gaps" in r for r in rows_in.values())
+    has_bias = any(r.get("bias") is not None for r in rows_in.values())
+    has_no_map = any(r.get("no_map_fixes") for r in rows_in.values())
+    spread = n_seeds > 1
+    header = ["matcher", "RMSE [m]"] + (["±std", "95% CI"] if spread else [])
+    header += ["final [m]", "p95 [m]", "success", "RMSE/INS", "RMSE/PCRLB", "ms/step (median, p95)"]
+    header += ["NEES", "in 95%"] if has_nees else []
+    header += ["bias (final mGal)"] if has_bias else []
+    header += ["diverged runs"] + (["no-map fixes"] if has_no_map else []) + (["message gaps"] if has_gaps else [])
+    header += ["paper RMSE [m]"]
+    rows = []
+    for label, row in rows_in.items():
+        s = row.get("summary", {}).get("rmse_m", {})
+        ci = f"[{_fmt(s['ci95_low'])}, {_fmt(s['ci95_high'])}]" if s.get("ci95_low") is not None else "–"
+        cells = [label, _fmt(row["rmse_m"])] + ([_fmt(s.get("std")), ci] if spread else []) + [
+            _fmt(row["final_m"]), _fmt(row["p95_m"]),
+            f"{row['success_rate'] * 100:.1f}%", _fmt(row["rmse_m"] / ins if ins else None, ".2f"),
+            _fmt(row["rmse_m"] / bound if bound else None, ".2f"),
+            f"{_fmt(row.get('step_ms_median'), '.2f')}, {_fmt(row.get('step_ms_p95'), '.2f')}",
+        ]
+        if has_nees:
+            inside = row.get("inside_95")
+            cells += [_fmt(row.get("nees_mean"), ".1f"), "–" if inside is None else f"{inside * 100:.0f}%"]
+        if has_bias:
+            final = row.get("bias_final_mgal")
+            cells.append(f"{row.get('bias') or '–'}" + (f" ({final:.2f})" if final is not None else ""))
+        cells.append(str(row["diverged_runs"]))
+        if has_no_map:
+            cells.append(str(row.get("no_map_fixes", 0)))
+        if has_gaps:
+            cells.append(str(row.get("message_gaps", "–")))
+        cells.append(_fmt(paper.get(label), ".2f"))
+        rows.append(tuple(cells))
     if bound is not None:
-        lines.append(
+        rows.append(tuple(["**full-state PCRLB**", f"**{bound:.0f}**"] + ["–"] * (len(header) - 2)))
+    numeric = tuple(i > 0 and h != "bias (final mGal)" for i, h in enumerate(header))
+    return Table(tuple(header), tuple(rows), numeric)
+
+
+def column_notes(sc: dict) -> str:
+    """One sentence per column whose meaning is not obvious from its header."""
+    rows = sc["matchers"].values()
+    notes = ["success: share of scored fixes within the success radius",
+             "RMSE/PCRLB: how far above the accuracy limit (below 1 is suspect)",
+             "ms/step: compute time per matching sample"]
+    if any(r.get("nees_mean") is not None for r in rows):
+        notes.append("NEES: mean normalized estimation error squared of the reported covariance (2 when consistent), "
+                     "in 95%: share of fixes whose truth lies inside the 95% ellipse")
+    if any(r.get("bias") is not None for r in rows):
+        notes.append("bias: datum-offset handling (none, mean, state; ALGORITHM.md §9), in brackets the last "
+                     "estimated offset [mGal], mean over seeds")
+    notes.append("diverged runs: runs with any step flagged diverged")
+    if any(r.get("no_map_fixes") for r in rows):
+        notes.append("no-map fixes: fixes coasting on the INS where the map has no coverage (all seeds)")
+    if any("message_gaps" in r for r in rows):
+        notes.append("message gaps: fixes lost on the bus")
+    return "Columns: " + "; ".join(notes) + "."
+
+
+def scenario_notes(name: str, sc: dict, reference: str, paper: dict) -> list[Block]:
+    """The bound, the inverse-crime warning, the paper's ordering, Table 4 and the ratios."""
+    out: list[Block] = []
+    bound = sc.get("pcrlb_rmse_m")
+    if bound is not None:
+        out.append(Paragraph(
             f"Accuracy limit: full-state PCRLB {bound:.0f} m"
             + (f"; white-map-error bound {sc['pcrlb_white_rmse_m']:.0f} m (optimistic)" if sc.get("pcrlb_white_rmse_m") else "")
-            + (f"; 2-D random-walk bound {sc['pcrlb_rw_rmse_m']:.0f} m (diagnostic only, not a bound for this world)" if sc.get("pcrlb_rw_rmse_m") else "")
+            + (f"; 2-D random-walk bound {sc['pcrlb_rw_rmse_m']:.0f} m (diagnostic only, not a bound for this world)"
+               if sc.get("pcrlb_rw_rmse_m") else "")
             + "."
-        )
-        better = [l for l, r in sc["matchers"].items() if r["rmse_m"] < 0.9 * bound]
+        ))
+        better = [label for label, r in sc["matchers"].items() if r["rmse_m"] < 0.9 * bound]
         if better:
-            lines.append(
-                f"**Warning:** {', '.join(better)} beat the full-state bound by more than 10%: that signals an inverse crime "
-                "or truth leaking into a matcher (ALGORITHM.md §10)."
-            )
+            out.append(Paragraph(
+                f"**Warning:** {', '.join(better)} beat the full-state bound by more than 10%: that signals an inverse "
+                "crime or truth leaking into a matcher (ALGORITHM.md §10)."
+            ))
     note = ordering_note(sc["matchers"], paper)
     if note:
-        lines += ["", note]
+        out.append(Paragraph(note))
     if reference == "ablation":
-        lines += ["", "Paper Table 4 (success rate, s/step): " + "; ".join(
-            f"{k} {v[0] * 100:.1f}% / {v[1]:.2f} s" for k, v in PAPER_ABLATION.items())]
+        out.append(Paragraph("Paper Table 4 (success rate, s/step): " + "; ".join(
+            f"{k} {v[0] * 100:.1f}% / {v[1]:.2f} s" for k, v in PAPER_ABLATION.items()) + "."))
+    pm = paper.get("pc-mapf-gm")
+    ratios = []
+    for other in ("tercom", "iccp", "ins"):
+        if pm and other in paper and "pc-mapf-gm" in sc["matchers"] and other in sc["matchers"]:
+            ratios.append(
+                f"PC-MAPF-GM / {other.upper()}: paper {pm / paper[other]:.2f}, here "
+                f"{sc['matchers']['pc-mapf-gm']['rmse_m'] / sc['matchers'][other]['rmse_m']:.2f}"
+            )
+    if ratios:
+        out.append(Paragraph("Ratios (maps and tracks differ from the paper's, so compare ratios, not metres): "
+                             + "; ".join(ratios) + "."))
+    return out
+
+
+def scenario_figures(out_dir: Path, name: str, images: list[Path] | None) -> list[Block]:
+    """The figures of scenario ``name`` that exist (those in ``images``, or on disk when None), in report order."""
+    from gravnav.plots import FIGURE_KINDS, figure_path
+
+    wanted = None if images is None else {Path(p).resolve() for p in images}
+    figs: list[Block] = []
+    for kind in FIGURE_KINDS:
+        path = figure_path(out_dir, kind, name)
+        if (wanted is None and path.is_file()) or (wanted is not None and path.resolve() in wanted):
+            figs.append(Figure(Path(path.name), *FIGURE_TEXT[kind]))
+    return figs
+
+
+def scenario_section(out_dir: Path, name: str, sc: dict, results: dict, images: list[Path] | None) -> list[Block]:
+    reference = results.get("reference", "")
+    paper = paper_reference_for(reference, name)
+    blocks: list[Block] = [Heading(2, f"Scenario `{name}`")]
+    if sc["config"].get("description"):
+        blocks.append(Paragraph(sc["config"]["description"]))
+    blocks.append(Paragraph(scenario_facts(name, sc, len(results["seeds"]))))
+    blocks.append(Heading(3, "Results"))
+    blocks.append(results_table(sc, paper, len(results["seeds"])))
+    blocks.append(Paragraph(column_notes(sc)))
     if paper:
-        pm = paper.get("pc-mapf-gm")
+        blocks.append(Paragraph(f"The paper's RMSE column is its reported figure for the same method ({paper_source(reference)}); "
+                                "its maps and tracks are not ours."))
+    blocks += scenario_notes(name, sc, reference, paper)
+    figs = scenario_figures(out_dir, name, images)
+    if figs:
+        blocks.append(Heading(3, "Figures"))
+        blocks += figs
+    return blocks
+
+
+def bus_section(results: dict) -> list[Block]:
+    """What the bus carried in a bench run: run times, the recorder, per matcher and per stream."""
+    bus, bench = results.get("bus"), results.get("bench")
+    if not bus and not bench:
+        return []
+    bus, bench = bus or {}, bench or {}
+    blocks: list[Block] = [Heading(2, "Bus")]
+    facts = []
+    if bench:
+        facts.append(f"bench wall time {_fmt(bench.get('wall_s'), '.1f')} s ({_fmt(bench.get('ready_s'), '.1f')} s until "
+                     f"every service was ready, {_fmt(bench.get('stream_s'), '.1f')} s streaming)")
+        rt = bench.get("realtime") or 0.0
+        facts.append(f"pacing: {'%g x real time' % rt if rt else 'unpaced (as fast as the slowest matcher takes it)'}")
+        if bench.get("router"):
+            facts.append(f"router: `{bench['router']}`")
+    if bus.get("wall_s") is not None:
+        facts.append(f"evaluator wall time {bus['wall_s']:.1f} s")
+    eos = bus.get("end_of_stream") or {}
+    if eos:
+        facts.append("end of stream: " + ", ".join(f"{k} {v}" for k, v in eos.items()))
+    streams = bus.get("streams") or []
+    if streams:
+        facts.append(f"messages seen by the evaluator: {sum(s.get('received', 0) for s in streams)}, "
+                     f"sequence gaps {sum(s.get('gaps', 0) for s in streams)}")
+    ev = bus.get("evaluator") or {}
+    if ev:
+        facts.append("evaluator counters: " + ", ".join(f"{k} {v}" for k, v in ev.items()))
+    rec = bench.get("recorder") or {}
+    if rec:
+        gaps = sum(v for k, v in rec.items() if k.startswith("gaps_") and isinstance(v, (int, float)))
+        facts.append(f"recorder: {rec.get('written', '?')} messages written to `{bench.get('session_mcap', 'session.mcap')}`,"
+                     f" gaps {gaps:g}")
+    if bench.get("exit_codes"):
+        codes = bench["exit_codes"]
+        facts.append("exit codes: " + (", ".join(f"{k} {v}" for k, v in codes.items()) if isinstance(codes, dict)
+                                       else str(codes)))
+    if facts:
+        blocks.append(Bullets(tuple(facts)))
+    matchers = bus.get("matchers") or {}
+    if matchers:
+        blocks.append(Heading(3, "Matchers on the bus"))
+        header = ("matcher", "status", "fixes received", "fixes published", "message gaps", "sensor gaps seen",
+                  "malformed dropped", "latency ms (median, p99)", "in matcher ms (median, p99)")
         rows = []
-        for other in ("tercom", "iccp", "ins"):
-            if pm and other in paper and "pc-mapf-gm" in sc["matchers"] and other in sc["matchers"]:
-                rows.append(
-                    f"PC-MAPF-GM / {other.upper()}: paper {pm / paper[other]:.2f}, here "
-                    f"{sc['matchers']['pc-mapf-gm']['rmse_m'] / sc['matchers'][other]['rmse_m']:.2f}"
-                )
-        if rows:
-            lines += ["", "Ratios (maps and tracks differ from the paper's, so compare ratios, not metres): " + "; ".join(rows) + "."]
-    lines.append("")
-    return lines
+        for label, r in matchers.items():
+            rows.append((
+                label, str(r.get("matcher_status", "–")), str(r.get("fixes_received", "–")),
+                str(r.get("fixes_published") if r.get("fixes_published") is not None else "–"),
+                str(r.get("message_gaps", "–")),
+                str(r.get("sensor_gaps_seen_by_matcher") if r.get("sensor_gaps_seen_by_matcher") is not None else "–"),
+                str(r.get("dropped_malformed_by_matcher") if r.get("dropped_malformed_by_matcher") is not None else "–"),
+                f"{_fmt(r.get('latency_ms_median'), '.1f')}, {_fmt(r.get('latency_ms_p99'), '.1f')}",
+                f"{_fmt(r.get('processing_ms_median'), '.2f')}, {_fmt(r.get('processing_ms_p99'), '.2f')}",
+            ))
+        blocks.append(Table(header, tuple(rows), (False, False) + (True,) * 7))
+        blocks.append(Paragraph("Latency: gravity sample published to the fix that uses it published. Unpaced, the "
+                                "simulator runs as fast as the slowest matcher takes it, so this is mostly time queued "
+                                "in transport buffers; a paced run (`--realtime X`) measures what a vehicle would see."))
+    if streams:
+        blocks.append(Heading(3, "Streams seen by the evaluator"))
+        rows = tuple((str(s.get("kind")), f"`{s.get('publisher')}`", str(s.get("received", "–")), str(s.get("gaps", "–")),
+                      str(s.get("late", "–")), str(s.get("duplicates", "–"))) for s in streams)
+        blocks.append(Table(("kind", "publisher", "received", "gaps", "late", "duplicates"), rows,
+                            (False, False, True, True, True, True)))
+    return blocks
 
 
-def write_report(out_dir: Path, results: dict, extra_sections: list[str] | None = None) -> Path:
-    """Write ``report.md`` for ``results`` into ``out_dir``."""
-    lines = [
-        f"# gravnav run `{results['run_id']}` — {results['preset']}",
-        "",
-        results.get("description") or "",
-        "",
-        f"- git revision: `{results['git_revision']}`",
-        f"- created: {results['created']}",
-        f"- seeds: {', '.join(map(str, results['seeds']))}",
-        "- errors are scored at matching samples from the 60th on (the paper starts matching there); "
-        "success = error <= 500 m; all figures are means over seeds unless marked.",
-        "",
-    ]
+def config_section(results: dict) -> list[Block]:
+    blocks: list[Block] = [Heading(2, "Resolved config")]
+    blocks.append(Paragraph("Every field of every scenario as it ran, defaults filled in."))
     for name, sc in results["scenarios"].items():
-        lines += scenario_section(name, sc, results.get("reference", ""), len(results["seeds"]))
-    lines += extra_sections or []
-    lines += [
-        "Data: Gulf of Alaska marine free-air anomaly grid from GMT's public data cache; synthetic fields are gravnav's own.",
-        "",
-    ]
-    path = Path(out_dir) / "report.md"
-    path.write_text("\n".join(lines))
-    return path
+        blocks.append(Details(f"scenario {name} (JSON)", json.dumps(sc["config"], indent=2), "json"))
+    return blocks
+
+
+def data_note(results: dict) -> list[Block]:
+    sources = {str(sc["config"]["map"]["source"]) for sc in results["scenarios"].values()}
+    notes = []
+    if any("AK_gulf" in s for s in sources):
+        notes.append("Gulf of Alaska marine free-air anomaly grid from GMT's public data cache.")
+    if "synthetic" in sources:
+        notes.append("Synthetic fields are gravnav's own.")
+    others = sorted(s for s in sources if s != "synthetic" and "AK_gulf" not in s)
+    if others:
+        notes.append("Map files: " + ", ".join(f"`{s}`" for s in others) + ".")
+    return [Paragraph("Data: " + " ".join(notes))] if notes else []
+
+
+def report_blocks(out_dir: Path, results: dict, images: list[Path] | None = None) -> list[Block]:
+    """Every block of the report of ``results`` (figures looked up in ``out_dir``)."""
+    blocks = run_facts(results)
+    for name, sc in results["scenarios"].items():
+        blocks += scenario_section(Path(out_dir), name, sc, results, images)
+    blocks += bus_section(results)
+    blocks += config_section(results)
+    blocks += data_note(results)
+    return blocks
+
+
+# ------------------------------------------------------------------ files
+def write_report(out_dir: Path, results: dict, images: list[Path] | None = None) -> Path:
+    """Write ``report.md`` and the self-contained ``report.html`` for ``results`` into ``out_dir``.
+
+    Parameters
+    ----------
+    out_dir : Path
+        The run folder.
+    results : dict
+        The results dict (``results.json``).
+    images : list of Path, optional
+        The figures to show (what :func:`gravnav.plots.plot_run` returned); None
+        shows the figures of :data:`gravnav.plots.FIGURE_KINDS` present in ``out_dir``.
+
+    Returns
+    -------
+    Path
+        The path of ``report.md``.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    blocks = report_blocks(out_dir, results, images)
+    md = out_dir / "report.md"
+    md.write_text(to_markdown(blocks, out_dir), encoding="utf-8")
+    title = f"gravnav run {results['run_id']} — {results['preset']}"
+    (out_dir / "report.html").write_text(to_html(blocks, title, out_dir), encoding="utf-8")
+    return md
+
+
+def write_run_report(out_dir: Path, results: dict) -> list[Path]:
+    """Draw the figures (when matplotlib is installed) and write both reports; returns every file written."""
+    try:
+        from gravnav.plots import plot_run
+
+        images = plot_run(out_dir, results)
+    except ImportError:  # matplotlib is the optional ``plot`` extra
+        images = []
+    md = write_report(out_dir, results, images)
+    return [*images, md, md.with_suffix(".html")]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m gravnav.experiment.report",
+        description="Redraw the figures and rewrite report.md and report.html of a run folder.",
+        epilog="example:\n  python -m gravnav.experiment.report runs/paper-sim",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("run_dir", type=Path, help="a run folder holding results.json (and tracks/)")
+    args = parser.parse_args(argv)
+    path = args.run_dir / "results.json"
+    try:
+        results = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        print(f"gravnav report: error: cannot read {path}: {exc}", file=sys.stderr)
+        return 2
+    for p in write_run_report(args.run_dir, results):
+        print(p)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
