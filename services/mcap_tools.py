@@ -70,11 +70,14 @@ def info_text(path: str | os.PathLike) -> str:
     )
     if s["topics"]:
         width = max(len(t) for t in s["topics"])
+        # a channel of another encoding (the Foxglove JSON views) shows its schema name
+        labels = {topic: row["kind"] or row["schema"] or "?" for topic, row in s["topics"].items()}
+        label_width = max(10, *(len(v) for v in labels.values()))
         lines.append("topics:")
         for topic, row in s["topics"].items():
             span = (row["last_ns"] - row["first_ns"]) / 1e9
             pubs = ",".join(row["publishers"]) or "-"
-            lines.append(f"  {topic:<{width}}  {row['kind'] or '?':<10} {row['count']:>8}  {span:9.3f} s  from {pubs}")
+            lines.append(f"  {topic:<{width}}  {labels[topic]:<{label_width}} {row['count']:>8}  {span:9.3f} s  from {pubs}")
     total_gaps = s["gaps"]
     lines.append(f"seq gaps:    {total_gaps}" + ("" if total_gaps else " (every stream complete)"))
     for st in s["streams"]:
