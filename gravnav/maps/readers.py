@@ -519,11 +519,16 @@ def load_netcdf_geographic(
     return grid
 
 
+def _cropped(grid: GeographicGrid, region) -> GeographicGrid:
+    return grid if region is None else grid.crop(region)
+
+
 def read_netcdf_grid(path, *, variable: str | None = None, frame: LocalFrame | None = None, spacing_m=None,
-                     scale: float = 1.0) -> GravityMap:
-    """A GMT / COARDS / CF netCDF lon/lat grid as a local :class:`GravityMap` [mGal after ``scale``]."""
+                     scale: float = 1.0, region=None) -> GravityMap:
+    """A GMT / COARDS / CF netCDF lon/lat grid as a local :class:`GravityMap` [mGal after ``scale``],
+    optionally cropped to ``region = (lon_min, lon_max, lat_min, lat_max)`` [deg] first."""
     grid = load_netcdf_geographic(path, variable=variable, scale=scale)
-    return project_to_local(grid, frame=frame, spacing_m=spacing_m)
+    return project_to_local(_cropped(grid, region), frame=frame, spacing_m=spacing_m)
 
 
 def load_tasman_geographic(path) -> GeographicGrid:
@@ -531,9 +536,10 @@ def load_tasman_geographic(path) -> GeographicGrid:
     return load_netcdf_geographic(path, variable="z", scale=0.1, lat_transform=mercator_to_latitude)
 
 
-def read_tasman_grid(path, *, frame: LocalFrame | None = None, spacing_m=None) -> GravityMap:
-    """``tasman_grav.nc`` (Sandwell & Smith V15.2 free-air, Mercator img extract) as a local map [mGal]."""
-    return project_to_local(load_tasman_geographic(path), frame=frame, spacing_m=spacing_m)
+def read_tasman_grid(path, *, frame: LocalFrame | None = None, spacing_m=None, region=None) -> GravityMap:
+    """``tasman_grav.nc`` (Sandwell & Smith V15.2 free-air, Mercator img extract) as a local map [mGal],
+    optionally cropped to ``region`` [deg] (geodetic latitudes) first."""
+    return project_to_local(_cropped(load_tasman_geographic(path), region), frame=frame, spacing_m=spacing_m)
 
 
 # ----------------------------------------------------------------- EIGEN-6C4
@@ -613,9 +619,9 @@ def load_ascii_geographic(path, *, rel_tol: float = 1e-2) -> GeographicGrid:
     return GeographicGrid.from_axes(ulon, ulat, values, registration="gridline", name=path.stem, source=str(path))
 
 
-def read_ascii_grid(path, *, frame: LocalFrame | None = None, spacing_m=None) -> GravityMap:
-    """An ASCII ``lon lat value`` grid [deg, deg, mGal] as a local map."""
-    return project_to_local(load_ascii_geographic(path), frame=frame, spacing_m=spacing_m)
+def read_ascii_grid(path, *, frame: LocalFrame | None = None, spacing_m=None, region=None) -> GravityMap:
+    """An ASCII ``lon lat value`` grid [deg, deg, mGal] as a local map, optionally cropped to ``region`` [deg]."""
+    return project_to_local(_cropped(load_ascii_geographic(path), region), frame=frame, spacing_m=spacing_m)
 
 
 # ----------------------------------------------------------------- dispatch
@@ -643,7 +649,8 @@ def read_map(path_or_name: str | os.PathLike, **kw) -> GravityMap:
     :func:`read_eigen6c4_anomaly` (needs ``region=``); other netCDF ->
     :func:`read_netcdf_grid`; anything else -> :func:`read_ascii_grid`. A bare file name
     is looked up with :func:`gravnav.data_path.find_data_file`. Keyword arguments go
-    to the chosen reader.
+    to the chosen reader; every reader takes ``region=(lon_min, lon_max, lat_min,
+    lat_max)`` [deg], a geographic crop applied before the projection.
     """
     path = _resolve(path_or_name)
     stem = path.name.lower()

@@ -4,6 +4,17 @@ A scenario is a TOML file (the presets ship in ``gravnav/scenario/presets``) wit
 the tables ``[map]``, ``[world]``, ``[trajectory]``, ``[ins]``, ``[belief]``,
 ``[gravimeter]``, ``[sampling]`` and ``[experiment]``; every field has the default
 of ALGORITHM.md and an error in any field names it (``trajectory.speed_kn: ...``).
+
+Cruise scenarios
+----------------
+``trajectory.kind = "track"`` makes the true trajectory a real ship track
+(``trajectory.track``, read by :mod:`gravnav.world.tracks`), optionally cut to
+``trajectory.track_slice``; ``gravimeter.source = "track"`` makes its measured
+free-air anomaly the gravimeter, ``"model"`` simulates readings on the truth field
+along it. ``sampling.match_interval_s = "auto"`` lets the matching interval follow
+the data (the median spacing of the track's gravity records). Such a config is
+*resolved* by :func:`gravnav.scenario.cruise.resolve_cruise`, which fills in the
+interval and the track's duration; see that module.
 """
 
 from __future__ import annotations
@@ -17,6 +28,7 @@ from typing import Any, Literal
 from gravnav.configio import ConfigError, from_dict, load_toml, merge, to_dict
 from gravnav.world.gravimeter import GravimeterModel
 from gravnav.world.ins import InsGrade
+from gravnav.world.tracks import DEFAULT_MAX_SPEED_KN
 
 PRESET_PACKAGE = "gravnav.scenario.presets"
 
@@ -108,9 +120,11 @@ class TrajectoryConfig:
 
     Parameters
     ----------
-    kind : {"lawnmower", "waypoints"}
+    kind : {"lawnmower", "waypoints", "track"}
+        A synthetic pattern, or a real ship track read from ``track``.
     start : [east, north] or [lon, lat]
         Start of the track: metres in the map frame, or degrees (``start_frame``).
+        For ``kind = "track"`` only used with ``track_placement = "start"``.
     start_frame : {"map", "lonlat"}
         How ``start`` is given; "lonlat" needs a geographic map.
     heading_deg : float
@@ -118,16 +132,35 @@ class TrajectoryConfig:
     leg_length_km, leg_spacing_km : float
         Lawnmower leg length and spacing [km].
     speed_kn : float
-        Speed over ground [kn] (4-6 kn in the paper).
+        Speed over ground [kn] (4-6 kn in the paper). For ``kind = "track"`` only
+        used by a timeless track (``lon lat value``), whose times it gives.
     duration_h : float
-        Duration [h].
+        Duration [h]. For ``kind = "track"`` the track's own duration, filled in
+        by :func:`~gravnav.scenario.cruise.resolve_cruise` (a given value is replaced).
     turn_radius_m : float or None
         Turn radius [m]; None = half the leg spacing.
     waypoints_m : list of [east, north]
         Waypoints in the map frame [m] for ``kind = "waypoints"``.
+    track : str or None
+        Track file for ``kind = "track"``: a name found through the data path
+        (:func:`gravnav.data_path.find_data_file`) or a path; MGD77T (``.m77t``),
+        MGD77 (``.mgd77``, ``.m77``) or ``lon lat [time] value`` text.
+    track_slice : [i0, i1] or None
+        Use the file's data records ``i0 <= i < i1`` (0-based, as in the file,
+        bad records included in the count); None = all.
+    track_placement : {"geographic", "start"}
+        "geographic": the track where it was sailed (projected into the map frame;
+        needs a geographic map). "start": the track's shape, in metres east/north of
+        its first fix (azimuthal-equidistant about that fix, north kept north), moved
+        so that the first fix lies at ``start``: real geometry over any grid.
+    track_max_speed_kn : float
+        Navigation sanity limit [kn]: fixes implying a faster speed are dropped.
+    allow_off_map : bool
+        False: a track leaving the reference map is a configuration error. True:
+        allowed; there the map gives NaN and the matchers coast on the INS.
     """
 
-    kind: Literal["lawnmower", "waypoints"] = "lawnmower"
+    kind: Literal["lawnmower", "waypoints", "track"] = "lawnmower"
     start: tuple[float, float] = (0.0, 0.0)
     start_frame: Literal["map", "lonlat"] = "map"
     heading_deg: float = 90.0
@@ -137,6 +170,11 @@ class TrajectoryConfig:
     duration_h: float = 8.0
     turn_radius_m: float | None = None
     waypoints_m: tuple[tuple[float, float], ...] = ()
+    track: str | None = None
+    track_slice: tuple[int, int] | None = None
+    track_placement: Literal["geographic", "start"] = "geographic"
+    track_max_speed_kn: float = DEFAULT_MAX_SPEED_KN
+    allow_off_map: bool = False
 
     def __post_init__(self):
         if not 0 < self.speed_kn <= 30:
@@ -147,6 +185,15 @@ class TrajectoryConfig:
             raise ConfigError("trajectory.leg_length_km/leg_spacing_km: must be > 0")
         if self.kind == "waypoints" and len(self.waypoints_m) < 2:
             raise ConfigError("trajectory.waypoints_m: needs at least two waypoints for kind = 'waypoints'")
+        if self.kind == "track" and not (self.track and self.track.strip()):
+            raise ConfigError("trajectory.track: required for kind = 'track' (a track file name or path)")
+        if self.track_slice is not None:
+            i0, i1 = self.track_slice
+            if i0 < 0 or i1 < i0 + 2:
+                raise ConfigError(f"trajectory.track_slice: needs 0 <= i0 and i1 >= i0 + 2 (records i0 <= i < i1), "
+                                  f"got {list(self.track_slice)}")
+        if not self.track_max_speed_kn > 0:
+            raise ConfigError(f"trajectory.track_max_speed_kn: must be > 0, got {self.track_max_speed_kn}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -157,18 +204,49 @@ class SamplingConfig:
     ----------
     sample_rate_hz : float
         Raw INS / gravimeter rate [Hz].
-    match_interval_s : float
-        Interval between matching samples [s].
+    match_interval_s : float or "auto"
+        Interval between matching samples [s]. ``"auto"`` (``kind = "track"``
+        only): the interval follows the data, the median spacing of the track's
+        gravity records rounded to whole seconds, never less than the raw sample
+        period; :func:`~gravnav.scenario.cruise.resolve_cruise` replaces
+        ``"auto"`` with that number.
     """
 
     sample_rate_hz: float = 1.0
-    match_interval_s: float = 60.0
+    match_interval_s: float | Literal["auto"] = 60.0
 
     def __post_init__(self):
         if self.sample_rate_hz <= 0:
             raise ConfigError("sampling.sample_rate_hz: must be > 0")
+        if self.match_interval_s == "auto":
+            return
         if self.match_interval_s * self.sample_rate_hz < 1:
             raise ConfigError("sampling.match_interval_s: must span at least one raw sample")
+
+
+@dataclass(frozen=True, kw_only=True)
+class GravimeterConfig(GravimeterModel):
+    """The gravimeter: where the readings come from, and the simulated model's errors.
+
+    Parameters
+    ----------
+    source : {"model", "track"}
+        "model": readings simulated on the truth field along the true track
+        (:class:`~gravnav.world.gravimeter.GravimeterModel`). "track": the real
+        free-air anomaly measured along a ``kind = "track"`` trajectory is the
+        gravimeter: no synthetic noise is added (``noise_mgal`` is not applied;
+        ``bias_mgal`` and ``drift_mgal_per_h``, default 0, still are, to perturb
+        real data on purpose).
+    noise_mgal, bias_mgal, drift_mgal_per_h : float
+        As :class:`~gravnav.world.gravimeter.GravimeterModel`.
+    """
+
+    source: Literal["model", "track"] = "model"
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.source not in ("model", "track"):
+            raise ValueError(f"source: expected 'model' or 'track', got {self.source!r}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -213,9 +291,17 @@ class ScenarioConfig:
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
     ins: InsGrade = field(default_factory=InsGrade)
     belief: InsGrade | None = None
-    gravimeter: GravimeterModel = field(default_factory=GravimeterModel)
+    gravimeter: GravimeterConfig = field(default_factory=GravimeterConfig)
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
     experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
+
+    def __post_init__(self):
+        if self.trajectory.kind != "track":
+            if self.gravimeter.source == "track":
+                raise ConfigError("gravimeter.source: 'track' needs trajectory.kind = 'track' (a real cruise)")
+            if self.sampling.match_interval_s == "auto":
+                raise ConfigError("sampling.match_interval_s: 'auto' follows a track's gravity records; "
+                                  "it needs trajectory.kind = 'track'")
 
     @property
     def belief_grade(self) -> InsGrade:

@@ -7,6 +7,13 @@
 2. the INS errors along the true track (the simulator's own error model);
 3. the gravimeter noise, z = truth(p_true) + v.
 
+A cruise scenario (``trajectory.kind = "track"``, :mod:`gravnav.scenario.cruise`)
+takes the true track from a real ship track; with ``gravimeter.source = "track"`` z
+is the measured anomaly at the record epochs (NaN elsewhere) and the truth field is
+the reference map itself. ``build_world`` resolves the config first
+(:func:`~gravnav.scenario.cruise.resolve_cruise`) and ``World.config`` is the
+resolved one.
+
 The reference map, its pyramid and suitability depend on the scenario only and
 are built once per process. The matchers see the reference map, never the truth.
 Each matcher gets its own generator from :func:`matcher_rng` (seed and name), so a
@@ -30,7 +37,15 @@ from gravnav.maps.suitability import SuitabilityConfig
 from gravnav.maps import synthetic
 from gravnav.sampling import MatchingSample, MatchingSampler, RawEpoch
 from gravnav.scenario.config import MapConfig, ScenarioConfig
+from gravnav.scenario.cruise import (  # resolve_cruise is re-exported for callers of this module
+    measured_readings,
+    resolve_cruise,
+    scenario_track,
+    start_point,
+    track_trajectory,
+)
 from gravnav.world.ins import InsErrorModel, InsSolution, simulate_ins
+from gravnav.world.tracks import ShipTrack
 from gravnav.world.trajectory import Trajectory, lawnmower_for_duration, waypoint_track
 
 #: Latitude assumed for a synthetic map without geographic frame [deg].
@@ -77,8 +92,11 @@ def matching_sampler_for(config: ScenarioConfig, maps: MultiScaleMap) -> Matchin
     """A fresh streaming sampler with the belief model and the interval of ``config``.
 
     The offline runner and the matcher service both build their sampler here, so
-    they form bit-identical matching samples from the same raw epochs.
+    they form bit-identical matching samples from the same raw epochs. An
+    unresolved cruise config (``match_interval_s = "auto"``) is resolved first.
     """
+    if config.sampling.match_interval_s == "auto":
+        config = resolve_cruise(config)
     return MatchingSampler(belief_model_for(config, maps), match_interval_s=config.sampling.match_interval_s)
 
 
@@ -87,15 +105,18 @@ def latitude_of(ref: GravityMap) -> float:
     return float(ref.frame.lat0) if ref.frame is not None else SYNTHETIC_LATITUDE_DEG
 
 
-def build_trajectory(config: ScenarioConfig, ref: GravityMap) -> Trajectory:
-    """The true track of a scenario, in the map frame."""
+def build_trajectory(config: ScenarioConfig, ref: GravityMap, track: ShipTrack | None = None) -> Trajectory:
+    """The true track of a scenario, in the map frame.
+
+    For ``trajectory.kind = "track"`` the ship track (``track``, default: read from
+    the config) resampled at the raw rate. Leaving the map is a ConfigError unless
+    ``trajectory.allow_off_map``.
+    """
     tc = config.trajectory
-    if tc.start_frame == "lonlat":
-        if ref.frame is None:
-            raise ConfigError("trajectory.start_frame: 'lonlat' needs a geographic map; this map has no frame")
-        start = np.array(ref.frame.forward(*tc.start), dtype=float)
-    else:
-        start = np.array(tc.start, dtype=float)
+    if tc.kind == "track":
+        traj = track_trajectory(config, ref, track if track is not None else scenario_track(tc))
+        return _check_on_map(traj, ref, tc.allow_off_map)
+    start = start_point(tc, ref)
     speed = knots_to_ms(tc.speed_kn)
     dt = 1.0 / config.sampling.sample_rate_hz
     duration = tc.duration_h * 3600.0
@@ -113,10 +134,16 @@ def build_trajectory(config: ScenarioConfig, ref: GravityMap) -> Trajectory:
     else:
         pts = start + np.asarray(tc.waypoints_m, dtype=float)
         traj = waypoint_track(pts, speed_ms=speed, dt=dt, turn_radius_m=tc.turn_radius_m or 500.0)
-    if not ref.contains(traj.p).all():
+    return _check_on_map(traj, ref, tc.allow_off_map)
+
+
+def _check_on_map(traj: Trajectory, ref: GravityMap, allow_off_map: bool) -> Trajectory:
+    if not allow_off_map and not ref.contains(traj.p).all():
+        off = int(np.count_nonzero(~ref.contains(traj.p)))
         raise ConfigError(
-            f"trajectory: the track leaves the reference map {ref.name!r} "
-            f"(extent x {ref.extent[0]:.0f}..{ref.extent[1]:.0f} m, y {ref.extent[2]:.0f}..{ref.extent[3]:.0f} m)"
+            f"trajectory: the track leaves the reference map {ref.name!r} for {off} of {len(traj)} epochs "
+            f"(extent x {ref.extent[0]:.0f}..{ref.extent[1]:.0f} m, y {ref.extent[2]:.0f}..{ref.extent[3]:.0f} m); "
+            "set trajectory.allow_off_map = true to let the matchers coast on the INS there"
         )
     return traj
 
@@ -128,17 +155,24 @@ class World:
     Attributes
     ----------
     config : ScenarioConfig
+        The *resolved* config (:func:`~gravnav.scenario.cruise.resolve_cruise`):
+        a cruise's matching interval and duration are filled in.
     seed : int
     maps : MultiScaleMap
         The matcher's reference map (all scales + suitability).
     truth : GravityMap
-        The field the gravimeter measures (reference + map error + offset).
+        The field the gravimeter measures (reference + map error + offset). For
+        measured gravity (``gravimeter.source = "track"``) the reference map itself:
+        the real field has no separate model.
     trajectory : Trajectory
         The true track.
     ins : InsSolution
         The INS indicated track, velocity and propagated covariance.
     z : ndarray, shape (K,)
-        Gravimeter readings at the raw rate [mGal].
+        Gravimeter readings at the raw rate [mGal]; NaN when there is none
+        (off the map, or between the records of a measured track).
+    track : ShipTrack or None
+        The (cleaned, sliced) ship track of a cruise scenario, else None.
     """
 
     config: ScenarioConfig
@@ -148,6 +182,7 @@ class World:
     trajectory: Trajectory
     ins: InsSolution
     z: np.ndarray
+    track: ShipTrack | None = None
 
     @property
     def reference(self) -> GravityMap:
@@ -184,20 +219,29 @@ class World:
 
 
 def build_world(config: ScenarioConfig, seed: int) -> World:
-    """Build the seeded world of ``config`` (deterministic in ``seed``)."""
+    """Build the seeded world of ``config`` (deterministic in ``seed``); ``World.config`` is the resolved config."""
+    config = resolve_cruise(config)
     maps = reference_maps(config.map)
     ref = maps.finest
-    traj = build_trajectory(config, ref)
+    track = scenario_track(config.trajectory) if config.trajectory.kind == "track" else None
+    traj = build_trajectory(config, ref, track)
     ss_map, ss_ins, ss_grav = np.random.SeedSequence(int(seed)).spawn(3)
     w = config.world
-    truth = synthetic.truth_field(
-        ref,
-        np.random.default_rng(ss_map),
-        error_sigma_mgal=w.map_error_sigma_mgal,
-        correlation_m=w.map_error_correlation_m,
-        datum_offset_mgal=w.datum_offset_mgal,
-    )
+    measured = config.gravimeter.source == "track"
+    if measured:
+        truth = ref
+    else:
+        truth = synthetic.truth_field(
+            ref,
+            np.random.default_rng(ss_map),
+            error_sigma_mgal=w.map_error_sigma_mgal,
+            correlation_m=w.map_error_correlation_m,
+            datum_offset_mgal=w.datum_offset_mgal,
+        )
     world_ins = InsErrorModel(config.ins, latitude_of(ref))
     ins = simulate_ins(traj, world_ins, np.random.default_rng(ss_ins))
-    z = config.gravimeter.measure(truth.interp(traj.p), traj.t, np.random.default_rng(ss_grav))
-    return World(config=config, seed=int(seed), maps=maps, truth=truth, trajectory=traj, ins=ins, z=z)
+    if measured:
+        z = measured_readings(track, traj) + config.gravimeter.systematic(traj.t)
+    else:
+        z = config.gravimeter.measure(truth.interp(traj.p), traj.t, np.random.default_rng(ss_grav))
+    return World(config=config, seed=int(seed), maps=maps, truth=truth, trajectory=traj, ins=ins, z=z, track=track)
