@@ -288,7 +288,8 @@ def plot_errors(out_dir: Path, results: dict, scenario: str, *, tracks=None, log
         ax.plot(np.arange(len(e)), e, "-", color=colours[label], lw=1.2, label=name)
     if bound is not None:
         ax.plot(np.arange(len(bound)), bound, "--", color="black", lw=1.6, label="full-state PCRLB")
-    ax.axvline(DEFAULT_SCORE_FROM, color="0.4", ls=":", lw=1.0, label=f"scoring starts (sample {DEFAULT_SCORE_FROM})")
+    score_from = int(sc.get("config", {}).get("experiment", {}).get("score_from", DEFAULT_SCORE_FROM))
+    ax.axvline(score_from, color="0.4", ls=":", lw=1.0, label=f"scoring starts (sample {score_from})")
     values = np.concatenate([c[np.isfinite(c) & (c > 0)] for c in [*curves.values(), *([bound] if bound is not None else [])]])
     if log_y is None:
         log_y = bool(values.size) and np.percentile(values, 99) > 10**1.5 * max(np.percentile(values, 1), 1e-9)

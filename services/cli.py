@@ -21,7 +21,7 @@ import sys
 import time
 from pathlib import Path
 
-SERVICES = ("router", "map", "simulator", "replayer", "matcher", "recorder", "evaluator")
+SERVICES = ("router", "map", "simulator", "replayer", "matcher", "recorder", "evaluator", "foxglove_bridge")
 
 EXAMPLES = {
     "scenario": "gravnav scenario show paper-sim --set trajectory.duration_h=2",
@@ -126,10 +126,23 @@ def print_table(results: dict) -> None:
 
 
 def cmd_experiment(args) -> int:
+    from gravnav.configio import merge
+
     matchers = args.matchers.split(",") if args.matchers else None
-    out = Path(args.out or f"runs/{args.preset}")
-    run_experiment(args.preset, seeds=args.seeds, seed0=args.seed0, out=out, matchers=matchers,
-                   overrides=_overrides(args.set), workers=args.workers)
+    overrides = _overrides(args.set)
+    preset = args.preset
+    if args.track:  # a real cruise: the `cruise` scenario with this track and grid
+        preset = preset or "cruise"
+        base = {"trajectory": {"track": args.track, "track_slice": None}}
+        if args.map:
+            base["map"] = {"source": args.map, "region": None}
+        overrides = merge(base, overrides)
+    elif args.map:
+        raise SystemExit("gravnav experiment: --map needs --track (a simulated scenario sets its map with --set map.source=...)")
+    preset = preset or "paper-sim"
+    out = Path(args.out or f"runs/{Path(args.track).stem if args.track else preset}")
+    run_experiment(preset, seeds=args.seeds, seed0=args.seed0, out=out, matchers=matchers,
+                   overrides=overrides, workers=args.workers)
     return 0
 
 
@@ -170,14 +183,24 @@ def print_bus_summary(results: dict) -> None:
 
 
 def cmd_bench(args) -> int:
-    from services.launcher import Bench, LiveTable, expected_samples, simulated_plan
+    from services.launcher import Bench, LiveTable, cruise_plan, expected_samples, simulated_plan
 
     matchers = [m for m in args.matchers.split(",") if m] if args.matchers is not None else None
-    out = Path(args.out or f"runs/bench-{args.preset}-seed{args.seed}")
-    plan = simulated_plan(args.preset, out=out, seed=args.seed, matchers=matchers, overrides=args.set,
-                          realtime=args.realtime, external=_external(args.external), router=args.router,
-                          timeout_s=args.timeout, log_level=args.log_level, run_id=args.run_id,
-                          remote=[m for m in (args.remote or "").split(",") if m])
+    common = dict(seed=args.seed, matchers=matchers, overrides=args.set, realtime=args.realtime,
+                  external=_external(args.external), router=args.router, timeout_s=args.timeout,
+                  log_level=args.log_level, run_id=args.run_id, remote=[m for m in (args.remote or "").split(",") if m])
+    if args.track:
+        preset = args.preset or "cruise"
+        out = Path(args.out or f"runs/bench-{Path(args.track).stem}-seed{args.seed}")
+        plan = cruise_plan(args.track, out=out, grid=args.map, preset=preset, **common)
+    else:
+        if args.map:
+            raise SystemExit("gravnav bench: --map needs --track (a simulated scenario sets its map with --set map.source=...)")
+        preset = args.preset or "paper-sim"
+        out = Path(args.out or f"runs/bench-{preset}-seed{args.seed}")
+        plan = simulated_plan(preset, out=out, **common)
+    args.preset = preset
+    plan.foxglove = bool(args.foxglove)
     print(f"gravnav bench: run {plan.run_id}, '{args.preset}' seed {args.seed}, matchers "
           f"{', '.join(plan.labels + list(plan.external))} -> {out}", flush=True)
     results = Bench(plan, live=LiveTable(expected_samples(plan))).run()
@@ -292,7 +315,11 @@ def build_parser() -> argparse.ArgumentParser:
     sc.set_defaults(func=cmd_scenario)
 
     ex = add("experiment", "run scenario x matchers x seeds offline and write results.json + report.md")
-    ex.add_argument("--preset", default="paper-sim", help="experiment preset (paper-sim, ablation, scenarios, sensitivity) or scenario")
+    ex.add_argument("--preset", default=None,
+                    help="experiment preset (paper-sim, ablation, scenarios, sensitivity, real-data) or scenario (default paper-sim; with --track: cruise)")
+    ex.add_argument("--track", help="a real cruise: track file (MGD77T, MGD77, lon lat [time] value); its GPS is the truth, "
+                                    "its measured free-air anomaly the gravimeter")
+    ex.add_argument("--map", help="with --track: the reference grid file (GMT/COARDS netCDF, Mercator, EIGEN-6C4, ASCII)")
     ex.add_argument("--seeds", type=int, help="number of Monte Carlo seeds (default: the preset's)")
     ex.add_argument("--seed0", type=int, help="first seed (default 0)")
     ex.add_argument("--matchers", help="comma-separated matcher names (default: the preset's)")
@@ -302,7 +329,9 @@ def build_parser() -> argparse.ArgumentParser:
     ex.set_defaults(func=cmd_experiment)
 
     be = add("bench", "run the distributed navigation bench on this host and print the comparison table")
-    be.add_argument("--preset", default="paper-sim", help="scenario preset or TOML file (default paper-sim)")
+    be.add_argument("--preset", default=None, help="scenario preset or TOML file (default paper-sim; with --track: cruise)")
+    be.add_argument("--track", help="bench on a real cruise: track file (MGD77T, MGD77, lon lat [time] value) replayed as the source")
+    be.add_argument("--map", help="with --track: the reference grid file (default the preset's)")
     be.add_argument("--matchers", help="comma-separated matcher labels (default ins,tercom,iccp,sitan,pf,pc-mapf-gm)")
     be.add_argument("--seed", type=int, default=0, help="run seed (default 0)")
     be.add_argument("--out", help="run folder (default runs/bench-PRESET-seedS)")
@@ -311,6 +340,8 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--external", action="append", metavar="LABEL=COMMAND",
                     help="also start a matcher from a shell command; {connect} {run} {label} {python} are substituted (repeatable)")
     be.add_argument("--router", metavar="ENDPOINT", help="use this running router instead of starting one")
+    be.add_argument("--foxglove", action="store_true",
+                    help="also record Foxglove views (LocationFix / PosesInFrame of truth, INS and fixes; the map as a Grid)")
     be.add_argument("--run-id", help="run id (default: a new timestamped id); give it to matchers on other hosts")
     be.add_argument("--remote", metavar="LABELS",
                     help="comma-separated labels of matchers started on other hosts (`gravnav serve matcher --run RUN ...`): "

@@ -6,18 +6,18 @@ msgpack is not an encoding Foxglove decodes, so a session file recorded with
 schemas, whose official JSON Schemas are kept in ``services/foxglove_schemas/``
 (MIT, see the README there):
 
-==============================  =======================  ==========================================
-topic                           schema                   from
-==============================  =======================  ==========================================
-``/foxglove/truth``             ``foxglove.LocationFix``  every :class:`~messages.types.Truth`
-``/foxglove/ins``               ``foxglove.LocationFix``  every :class:`~messages.types.InsSolution`
-``/foxglove/fix/<label>``       ``foxglove.LocationFix``  every :class:`~messages.types.Fix` of matcher ``<label>``
-``/foxglove/poses/truth``       ``foxglove.PosesInFrame`` every Truth
-``/foxglove/poses/ins``         ``foxglove.PosesInFrame`` every InsSolution
-``/foxglove/poses/fix/<label>`` ``foxglove.PosesInFrame`` every Fix of ``<label>``
-``/foxglove/map``               ``foxglove.Grid``         the finest map scale, once
-``/foxglove/suitability``       ``foxglove.Grid``         its suitability, once
-==============================  =======================  ==========================================
+=================================  ==========================  =============================================
+topic                              schema                      from
+=================================  ==========================  =============================================
+``/foxglove/truth``                ``foxglove.LocationFix``    every :class:`~messages.types.Truth`
+``/foxglove/ins``                  ``foxglove.LocationFix``    every :class:`~messages.types.InsSolution`
+``/foxglove/fix/<label>``          ``foxglove.LocationFix``    every :class:`~messages.types.Fix` of matcher ``<label>``
+``/foxglove/poses/truth``          ``foxglove.PosesInFrame``   every Truth
+``/foxglove/poses/ins``            ``foxglove.PosesInFrame``   every InsSolution
+``/foxglove/poses/fix/<label>``    ``foxglove.PosesInFrame``   every Fix of ``<label>``
+``/foxglove/map``                  ``foxglove.Grid``           the finest map scale, once
+``/foxglove/suitability``          ``foxglove.Grid``           its suitability, once
+=================================  ==========================  =============================================
 
 The LocationFix topics feed Foxglove's Map panel, the PosesInFrame and Grid topics
 its 3D panel (display frame ``map``).
@@ -309,10 +309,23 @@ class FoxgloveConverter:
     frame : LocalFrame or None
         Geographic frame of the run's map; None (a map without one, or unknown)
         writes the PosesInFrame records only.
+    matchers : sequence of str
+        Matcher labels the run announced (``RunInfo.matchers``); only used to list
+        the topics ahead (:meth:`topics`), fixes of any other matcher convert too.
     """
 
-    def __init__(self, frame: LocalFrame | None):
+    def __init__(self, frame: LocalFrame | None, matchers=()):
         self.frame = frame
+        self.matchers = tuple(matchers)
+
+    def topics(self) -> list[tuple[str, str]]:
+        """``(topic, schema name)`` of every stream the run will have, known ahead (a live server advertises them)."""
+        out = []
+        for stream in ("truth", "ins", *(f"fix/{m}" for m in self.matchers)):
+            if self.frame is not None:
+                out.append((f"{TOPIC_PREFIX}/{stream}", LOCATION_FIX))
+            out.append((f"{TOPIC_PREFIX}/poses/{stream}", POSES_IN_FRAME))
+        return out
 
     def convert(self, msg: Message) -> list[FoxgloveRecord]:
         """The records of one message: LocationFix (with a frame) and PosesInFrame; [] for other kinds.
@@ -344,23 +357,50 @@ class FoxgloveConverter:
         return out
 
 
-def _retry_until(attempt, deadline: float, stop: threading.Event, retry_on: tuple[type[BaseException], ...]):
-    """``attempt(timeout_s)`` in slices of at most 1 s until it returns, ``deadline`` passes or ``stop`` is set.
+#: Pause between two attempts to reach the run source or the map service [s].
+_RETRY_PAUSE_S = 0.2
 
-    Raises the last ``retry_on`` error once out of time (or stopped).
+
+def _retry_until(attempt, deadline: float, stop: threading.Event, retry_on):
+    """``attempt(timeout_s)`` in slices of at most 1 s, pausing between tries, until it returns.
+
+    Raises the last error for which ``retry_on(error)`` is true once ``deadline``
+    (monotonic [s]) passes or ``stop`` is set; other errors at once.
     """
     while True:
         try:
             return attempt(min(1.0, max(deadline - time.monotonic(), 0.05)))
-        except retry_on:
-            if stop.is_set() or time.monotonic() >= deadline:
+        except Exception as exc:
+            if not retry_on(exc) or stop.is_set() or time.monotonic() >= deadline:
                 raise
+        stop.wait(min(_RETRY_PAUSE_S, max(deadline - time.monotonic(), 0.0)))
+
+
+def _fetch_map(session, map_name: str, deadline: float, stop: threading.Event):
+    """The whole map ``map_name``, retried while the service is missing or not fully up.
+
+    A map service answers ``info`` a moment before its tile queryable is declared,
+    so a tile query that nobody answers ("timeout") is retried too.
+    """
+    from services.map_client import MapQueryError, fetch_map_info, fetch_multiscale_map
+
+    def transient(exc) -> bool:
+        return isinstance(exc, MapQueryError) and exc.code in ("timeout", "internal")
+
+    def attempt(t: float):
+        fetch_map_info(session, map_name, timeout_s=t)  # cheap: is it served yet?
+        return fetch_multiscale_map(session, map_name, timeout_s=max(deadline - time.monotonic(), 1.0))
+
+    return _retry_until(attempt, deadline, stop, transient)
 
 
 def prepare_foxglove(
     session, run: str, timeout_s: float, log: logging.Logger, stop: threading.Event
 ) -> tuple[FoxgloveConverter, list[FoxgloveRecord]]:
     """The converter and the grid records of ``run``: its run description, then its map, within ``timeout_s`` [s].
+
+    The converter knows the run's matchers (from the run description) and the
+    map's geographic frame.
 
     Whatever is missing is logged (one ``foxglove_*`` event) and left out: without
     a run description or a map, PosesInFrame only and no grids; with a map lacking
@@ -379,25 +419,25 @@ def prepare_foxglove(
     stop : threading.Event
         Set to give up waiting (a signal).
     """
-    from services.map_client import MapQueryError, fetch_map_info, fetch_multiscale_map
+    from services.map_client import MapQueryError
     from services.run_context import fetch_run_info, map_name_for, scenario_from_run_info
 
     deadline = time.monotonic() + timeout_s
-    poses_only = FoxgloveConverter(frame=None)
     try:
-        info = _retry_until(lambda t: fetch_run_info(session, run, timeout_s=t), deadline, stop, (TimeoutError,))
+        info = _retry_until(
+            lambda t: fetch_run_info(session, run, timeout_s=t), deadline, stop, lambda e: isinstance(e, TimeoutError)
+        )
     except TimeoutError as exc:
         log_event(log, "foxglove_no_run_info", logging.WARNING, run=run, error=str(exc)[:200], writing="PosesInFrame only")
-        return poses_only, []
+        return FoxgloveConverter(frame=None), []
+    poses_only = FoxgloveConverter(frame=None, matchers=info.matchers)
     try:
         map_name = map_name_for(scenario_from_run_info(info).map)
     except (ValueError, TypeError, KeyError) as exc:  # a config_json the library cannot rebuild
         log_event(log, "foxglove_bad_run_info", logging.WARNING, run=run, error=str(exc)[:200], writing="PosesInFrame only")
         return poses_only, []
     try:
-        # wait for the map service in short slices (interruptible), then fetch the whole map
-        _retry_until(lambda t: fetch_map_info(session, map_name, timeout_s=t), deadline, stop, (MapQueryError,))
-        maps = fetch_multiscale_map(session, map_name, timeout_s=max(deadline - time.monotonic(), 1.0))
+        maps = _fetch_map(session, map_name, deadline, stop)
     except MapQueryError as exc:
         log_event(log, "foxglove_no_map", logging.WARNING, map=map_name, error=str(exc)[:200], writing="PosesInFrame only")
         return poses_only, []
@@ -410,4 +450,4 @@ def prepare_foxglove(
         )
     else:
         log_event(log, "foxglove_ready", map=map_name, lon0=frame.lon0, lat0=frame.lat0, shape="x".join(map(str, maps.finest.shape)))
-    return FoxgloveConverter(frame), records
+    return FoxgloveConverter(frame, matchers=info.matchers), records

@@ -123,6 +123,7 @@ class BenchPlan:
     router_listen: str | None = None
     wrap: dict[str, list[str]] = field(default_factory=dict)
     remote: list[str] = field(default_factory=list)
+    scenario: object = None  # the resolved ScenarioConfig when known (progress display)
     foxglove: bool = False
 
 
@@ -358,7 +359,9 @@ def simulated_plan(preset: str, *, out: Path, seed: int = 0, matchers: list[str]
     from gravnav.scenario.config import load_scenario
     from services.scenario_args import overrides_from
 
-    load_scenario(preset, overrides_from(overrides))
+    from gravnav.scenario.world import resolve_cruise
+
+    scenario = resolve_cruise(load_scenario(preset, overrides_from(overrides)))
     labels = list(matchers) if matchers is not None else list(DEFAULT_BENCH_MATCHERS)
     unknown = [m for m in labels if m not in available()]
     if unknown:
@@ -369,21 +372,40 @@ def simulated_plan(preset: str, *, out: Path, seed: int = 0, matchers: list[str]
               ",".join(labels + list(external or {}) + list(remote or [])), "--realtime", str(realtime)]
     return BenchPlan(run_id=run_id, out=Path(out), source=source, map_args=["--from-run", run_id], labels=labels,
                      external=dict(external or {}), router=router, timeout_s=timeout_s, log_level=log_level,
-                     remote=list(remote or []))
+                     remote=list(remote or []), scenario=scenario)
 
 
 def expected_samples(plan: BenchPlan) -> int:
-    """Matching samples the run will have (for the progress display)."""
-    from gravnav.scenario.config import load_scenario
-    from services.scenario_args import overrides_from
-
-    if plan.source[0] != "services.simulator":
+    """Matching samples the run will have (for the progress display; 0 when unknown)."""
+    cfg = plan.scenario
+    if cfg is None or cfg.sampling.match_interval_s == "auto":
         return 0
-    args = plan.source[1:]
-    preset = args[args.index("--preset") + 1]
-    sets = [args[i + 1] for i, a in enumerate(args) if a == "--set"]
-    cfg = load_scenario(preset, overrides_from(sets))
     return int(cfg.trajectory.duration_h * 3600.0 / cfg.sampling.match_interval_s) + 1
+
+
+def cruise_plan(track: str, *, out: Path, grid: str | None = None, preset: str = "cruise", seed: int = 0,
+                matchers: list[str] | None = None, overrides: list[str] | None = None, realtime: float = 0.0,
+                external: dict[str, str] | None = None, router: str | None = None, run_id: str | None = None,
+                timeout_s: float = 900.0, log_level: str = "INFO", remote: list[str] | None = None) -> BenchPlan:
+    """The plan of a bench on a real cruise: the replayer is the source (track truth, measured gravity)."""
+    from gravnav.experiment.results import new_run_id
+    from gravnav.matchers.registry import available
+    from gravnav.scenario.world import resolve_cruise
+    from services.replayer import cruise_config
+
+    scenario = resolve_cruise(cruise_config(preset, track, grid, list(overrides or [])))
+    labels = list(matchers) if matchers is not None else list(scenario.experiment.matchers)
+    unknown = [m for m in labels if m not in available()]
+    if unknown:
+        raise BenchError(f"--matchers: unknown matcher(s) {', '.join(unknown)}; available: {', '.join(available())}")
+    run_id = keys.check_chunk(run_id or new_run_id(), "run id")
+    sets = [a for item in overrides or [] for a in ("--set", item)]
+    source = ["services.replayer", "--track", str(track), *(["--map", str(grid)] if grid else []), "--preset", preset,
+              *sets, "--seed", str(seed), "--matchers", ",".join(labels + list(external or {}) + list(remote or [])),
+              "--realtime", str(realtime)]
+    return BenchPlan(run_id=run_id, out=Path(out), source=source, map_args=["--from-run", run_id], labels=labels,
+                     external=dict(external or {}), router=router, timeout_s=timeout_s, log_level=log_level,
+                     remote=list(remote or []), scenario=scenario)
 
 
 def recorded_run_info(mcap_path: Path):

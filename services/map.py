@@ -358,9 +358,10 @@ def _declare(rt: ServiceRuntime, server: MapServer, name: str) -> None:
 
         return on_query
 
-    rt.queryable(info_key, on_info)
+    # info last: a client that sees the info answered can at once ask for tiles and points
     rt.queryable(tile_key, answer(tile_key, server.tile))
     rt.queryable(point_key, answer(point_key, server.point))
+    rt.queryable(info_key, on_info)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -56,7 +56,7 @@ from messages.codec import decode
 from messages.sequence import SequenceTracker
 from messages.types import MESSAGE_BY_KIND, Control, ServiceStatus
 from services.common import ServiceRuntime, add_zenoh_args, log_event, setup_logging, zenoh_config_from_args
-from services.foxglove import FoxgloveConverter, FoxgloveRecord, map_records, schema_bytes
+from services.foxglove import FoxgloveConverter, FoxgloveRecord, prepare_foxglove, schema_bytes
 from services.mcap_io import DEFAULT_CHUNK_SIZE, McapSessionWriter
 
 SERVICE = "recorder"
@@ -241,62 +241,6 @@ class Recorder:
         if self.write_error:
             out["write_error"] = self.write_error
         return out
-
-
-def _retry_until(attempt, deadline: float, stop: threading.Event, retry_on: tuple[type[BaseException], ...]):
-    """``attempt(timeout_s)`` in slices of at most 1 s until it returns, ``deadline`` passes or ``stop`` is set.
-
-    Raises the last ``retry_on`` error once out of time (or stopped).
-    """
-    while True:
-        try:
-            return attempt(min(1.0, max(deadline - time.monotonic(), 0.05)))
-        except retry_on:
-            if stop.is_set() or time.monotonic() >= deadline:
-                raise
-
-
-def prepare_foxglove(
-    session: zenoh.Session, run: str, timeout_s: float, log: logging.Logger, stop: threading.Event
-) -> tuple[FoxgloveConverter, list[FoxgloveRecord]]:
-    """The converter and the grid records of ``run``: its run description, then its map, within ``timeout_s`` [s].
-
-    Whatever is missing is logged (one ``foxglove_*`` event) and left out: without
-    a run description or a map, PosesInFrame only and no grids; with a map lacking
-    a geographic frame, no LocationFix. Setting ``stop`` ends the waits early.
-    """
-    from services.map_client import MapQueryError, fetch_map_info, fetch_multiscale_map
-    from services.run_context import fetch_run_info, map_name_for, scenario_from_run_info
-
-    deadline = time.monotonic() + timeout_s
-    poses_only = FoxgloveConverter(frame=None)
-    try:
-        info = _retry_until(lambda t: fetch_run_info(session, run, timeout_s=t), deadline, stop, (TimeoutError,))
-    except TimeoutError as exc:
-        log_event(log, "foxglove_no_run_info", logging.WARNING, run=run, error=str(exc)[:200], writing="PosesInFrame only")
-        return poses_only, []
-    try:
-        map_name = map_name_for(scenario_from_run_info(info).map)
-    except (ValueError, TypeError, KeyError) as exc:  # a config_json the library cannot rebuild
-        log_event(log, "foxglove_bad_run_info", logging.WARNING, run=run, error=str(exc)[:200], writing="PosesInFrame only")
-        return poses_only, []
-    try:
-        # wait for the map service in short slices (interruptible), then fetch the whole map
-        _retry_until(lambda t: fetch_map_info(session, map_name, timeout_s=t), deadline, stop, (MapQueryError,))
-        maps = fetch_multiscale_map(session, map_name, timeout_s=max(deadline - time.monotonic(), 1.0))
-    except MapQueryError as exc:
-        log_event(log, "foxglove_no_map", logging.WARNING, map=map_name, error=str(exc)[:200], writing="PosesInFrame only")
-        return poses_only, []
-    frame = maps.finest.frame
-    records = map_records(maps)
-    if frame is None:
-        log_event(
-            log, "foxglove_no_geographic_frame", logging.WARNING, map=map_name,
-            writing="PosesInFrame and Grid only (LocationFix needs a geographic map)",
-        )
-    else:
-        log_event(log, "foxglove_ready", map=map_name, lon0=frame.lon0, lat0=frame.lat0, shape="x".join(map(str, maps.finest.shape)))
-    return FoxgloveConverter(frame), records
 
 
 def build_parser() -> argparse.ArgumentParser:

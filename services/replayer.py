@@ -111,6 +111,33 @@ def _decoded(rt: ServiceRuntime, items: list[tuple[str, bytes]]) -> Iterator[tup
         yield kind, payload_fields(msg)
 
 
+def cruise_config(preset: str, track: str, grid: str | None, sets: list[str]):
+    """The scenario of a real cruise: ``preset`` with the track (and grid) given, then ``--set`` overrides."""
+    from gravnav.configio import merge
+    from gravnav.scenario.config import load_scenario
+    from services.scenario_args import overrides_from
+
+    base = {"trajectory": {"track": track, "track_slice": None}}
+    if grid:
+        base["map"] = {"source": grid, "region": None}
+    return load_scenario(preset, merge(base, overrides_from(sets)))
+
+
+def _replay_cruise(args, zconfig, log) -> int:
+    """``--track``: be the source of a real cruise (the simulator's loop on the cruise world)."""
+    from services.simulator import serve_world
+
+    try:
+        scenario = cruise_config(args.preset, args.track, args.grid, args.set)
+    except (ValueError, OSError) as exc:
+        print(f"gravnav serve replayer: error: {exc}", file=sys.stderr)
+        return 2
+    matchers = [m for m in args.matchers.split(",") if m]
+    with ServiceRuntime(SERVICE, config=zconfig, instance=args.instance, run_id=args.run, logger=log, announce=False) as rt:
+        return serve_world(rt, args.run, scenario, args.seed, matchers, realtime=args.realtime,
+                           autostart=args.autostart, log=log)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m services.replayer", description="Replay a recorded gravnav session (MCAP) under a new run id.",
@@ -118,7 +145,15 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--run", required=True, help="run id of the replay (its keys gravnav/<run>/...)")
-    parser.add_argument("--mcap", required=True, type=Path, help="session file written by the recorder")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--mcap", type=Path, help="session file written by the recorder")
+    source.add_argument("--track", help="a real cruise instead: track file (MGD77T, MGD77, lon lat [time] value); "
+                                        "its GPS is the truth, its measured free-air anomaly the gravimeter")
+    parser.add_argument("--map", dest="grid", help="with --track: the reference grid (any supported grid file)")
+    parser.add_argument("--preset", default="cruise", help="with --track: the base scenario (default cruise)")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="with --track: scenario overrides")
+    parser.add_argument("--seed", type=int, default=0, help="with --track: seed of the simulated INS (default 0)")
+    parser.add_argument("--matchers", default="", help="with --track: matcher labels taking part (run description)")
     parser.add_argument(
         "--realtime", type=float, default=0.0, help="pace at X times the recorded run clock; 0 = as fast as the subscribers take it (default)"
     )
@@ -148,6 +183,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(exc))
     setup_logging(args.log_level.upper())
     log = logging.getLogger(f"gravnav.services.{SERVICE}")
+    if args.track is not None:
+        return _replay_cruise(args, config, log)
     t0 = time.perf_counter()
     try:
         recording = Recording(args.mcap)

@@ -64,11 +64,38 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    from gravnav.scenario.world import build_world
+def serve_world(rt: ServiceRuntime, run: str, config, seed: int, matchers: list[str], *, realtime: float = 0.0,
+                autostart: bool = False, log: logging.Logger) -> int:
+    """Be the source of ``run``: the world of ``(config, seed)`` on the bus (the module docstring's steps).
+
+    ``config`` is resolved first (``resolve_cruise``: a cruise's interval, duration and
+    map region come from its track), so every service of the run sees the same
+    resolved scenario in the run description. Shared with the replayer's cruise mode.
+    """
+    from gravnav.scenario.world import build_world, resolve_cruise
     from services.run_context import make_run_info, serve_run_info
     from services.stream_source import ControlListener, declare_stream_publishers, publish_stream, wait_for_start
 
+    config = resolve_cruise(config)
+    pubs = declare_stream_publishers(rt, run)
+    info = make_run_info(rt.stamper, config, seed, matchers)
+    serve_run_info(rt, run, info)  # answered at once: map, matchers and evaluator start in parallel
+    world = build_world(config, seed)
+    log_event(log, "world_built", scenario=config.name, seed=seed, epochs=len(world.ins.t))
+    status_pub = rt.publisher(keys.status(run, rt.service))
+    listener = ControlListener(rt, run)
+    if autostart:
+        rt.announce()
+    elif not wait_for_start(rt, run, listener=listener):
+        return 0
+    eos = publish_stream(rt, run, info, world_epochs(world), realtime=realtime, log=log, publishers=pubs)
+    status_pub.put(rt.status_message("done", {"scenario": config.name, "seed": seed, **eos}))
+    log_event(log, "stream_done", **eos)
+    listener.wait_shutdown_or_stop()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.log_level.upper())
     log = logging.getLogger("gravnav.services.simulator")
@@ -80,22 +107,8 @@ def main(argv: list[str] | None = None) -> int:
     matchers = [m for m in args.matchers.split(",") if m]
     with ServiceRuntime("simulator", config=zenoh_config_from_args(args), instance=args.instance, run_id=args.run,
                         logger=log, announce=False) as rt:
-        pubs = declare_stream_publishers(rt, args.run)
-        info = make_run_info(rt.stamper, config, args.seed, matchers)
-        serve_run_info(rt, args.run, info)  # answered at once: map, matchers and evaluator start in parallel
-        world = build_world(config, args.seed)
-        log_event(log, "world_built", scenario=config.name, seed=args.seed, epochs=len(world.ins.t))
-        status_pub = rt.publisher(keys.status(args.run, "simulator"))
-        listener = ControlListener(rt, args.run)
-        if args.autostart:
-            rt.announce()
-        elif not wait_for_start(rt, args.run, listener=listener):
-            return 0
-        eos = publish_stream(rt, args.run, info, world_epochs(world), realtime=args.realtime, log=log, publishers=pubs)
-        status_pub.put(rt.status_message("done", {"scenario": config.name, "seed": args.seed, **eos}))
-        log_event(log, "stream_done", **eos)
-        listener.wait_shutdown_or_stop()
-    return 0
+        return serve_world(rt, args.run, config, args.seed, matchers, realtime=args.realtime,
+                           autostart=args.autostart, log=log)
 
 
 if __name__ == "__main__":

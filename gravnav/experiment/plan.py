@@ -16,6 +16,7 @@ from importlib import resources
 from gravnav.configio import ConfigError
 from gravnav.experiment.runner import Case
 from gravnav.scenario.config import ScenarioConfig, load_scenario, preset_names
+from gravnav.scenario.cruise import resolve_cruise
 
 PRESET_PACKAGE = "gravnav.experiment.presets"
 
@@ -97,7 +98,7 @@ def load_experiment(name: str, *, matchers: list[str] | None = None, overrides: 
     for i, rd in enumerate(runs_data):
         if "scenario" not in rd:
             raise ConfigError(f"run[{i}].scenario: missing required field")
-        scen = load_scenario(rd["scenario"], overrides)
+        scen = resolve_cruise(load_scenario(rd["scenario"], overrides))  # a cruise's interval/region from its track
         names = list(matchers) if matchers else list(rd.get("matchers", scen.experiment.matchers))
         sweeps = [s for s in rd.get("sweep", []) if not matchers or s.get("matcher") in matchers]
         runs.append(ExperimentRun(scen, _cases(names, sweeps, scen.experiment.matcher_options)))

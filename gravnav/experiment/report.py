@@ -97,7 +97,10 @@ def run_facts(results: dict) -> list[Block]:
     ]
     if results.get("wall_s") is not None:
         facts.append(f"wall time: {results['wall_s']:.1f} s")
-    facts.append("errors are scored at matching samples from the 60th on (the paper starts matching there); "
+    first_sc = next(iter(results.get("scenarios", {}).values()), {})
+    score_from = int(first_sc.get("config", {}).get("experiment", {}).get("score_from", 59))
+    facts.append(f"errors are scored at matching samples from number {score_from + 1} on "
+                 f"({'the paper starts matching at the 60th' if score_from == 59 else 'the end of the first matching window'}); "
                  "success = error within the scenario's success radius; figures are means over seeds unless marked.")
     blocks: list[Block] = [Heading(1, f"gravnav run `{results['run_id']}` — {results['preset']}")]
     if results.get("description"):

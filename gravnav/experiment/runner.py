@@ -100,7 +100,7 @@ def score_run(run: MatcherRun, p_true: np.ndarray, *, score_from: int, success_r
 
 
 def assemble_task(world: World, samples: list[MatchingSample], runs: list[MatcherRun], truths: list[np.ndarray],
-                  score_from: int = DEFAULT_SCORE_FROM) -> dict:
+                  score_from: int | None = None) -> dict:
     """Score matcher runs of one world and add the bound: the task result of :func:`run_task`.
 
     Parameters
@@ -111,10 +111,13 @@ def assemble_task(world: World, samples: list[MatchingSample], runs: list[Matche
     runs : list of MatcherRun
     truths : list of ndarray, shape (len(run.fixes), 2)
         True position at each fix of each run [m].
-    score_from : int
-        First scored matching sample.
+    score_from : int, optional
+        First scored matching sample; default the scenario's ``experiment.score_from``.
     """
     from gravnav.experiment.bound import accuracy_bounds
+
+    if score_from is None:
+        score_from = world.config.experiment.score_from
 
     t = np.array([s.t for s in samples])
     rows, tracks = {}, {"t": t, "truth": world.truth_at(t), "ins": np.array([s.p_ins for s in samples])}
@@ -131,7 +134,7 @@ def assemble_task(world: World, samples: list[MatchingSample], runs: list[Matche
     return {"scenario": world.config.name, "seed": int(world.seed), "rows": rows, "bounds": bounds, "tracks": tracks}
 
 
-def run_task(config: ScenarioConfig, seed: int, cases: tuple[Case, ...], score_from: int = DEFAULT_SCORE_FROM):
+def run_task(config: ScenarioConfig, seed: int, cases: tuple[Case, ...], score_from: int | None = None):
     """Build the world of ``(config, seed)`` and run every case; returns rows, tracks and the bound."""
     world = build_world(config, seed)
     samples = world.matching_samples()

@@ -265,6 +265,10 @@ class ExperimentConfig:
         Matching success radius [m].
     matcher_options : table of tables
         Per-matcher config overrides, e.g. ``[experiment.matcher_options.pf] n_particles = 500``.
+    score_from : int
+        First scored matching sample (0-based) [-]; default 59, the paper's window
+        L = 60 (every matcher is compared on the same samples). A cruise with few,
+        sparse samples uses shorter windows and scores from their end.
     """
 
     matchers: tuple[str, ...] = ("ins", "tercom", "iccp", "sitan", "pf", "pc-mapf-gm")
@@ -272,10 +276,13 @@ class ExperimentConfig:
     seed0: int = 0
     success_radius_m: float = 500.0
     matcher_options: dict[str, dict[str, Any]] = field(default_factory=dict)
+    score_from: int = 59
 
     def __post_init__(self):
         if self.seeds < 1:
             raise ConfigError("experiment.seeds: must be >= 1")
+        if self.score_from < 0:
+            raise ConfigError(f"experiment.score_from: must be >= 0, got {self.score_from}")
         if not self.matchers:
             raise ConfigError("experiment.matchers: needs at least one matcher")
 

@@ -98,8 +98,21 @@ def data_match_interval(track: ShipTrack, sample_rate_hz: float) -> float:
     return float(max(np.rint(spacing), 1.0 / float(sample_rate_hz)))
 
 
+#: Margin of the map region cut around a track [deg].
+TRACK_REGION_MARGIN_DEG = 1.0
+
+
+def track_region(track: ShipTrack, margin_deg: float = TRACK_REGION_MARGIN_DEG) -> tuple[float, float, float, float]:
+    """``(lon_min, lon_max, lat_min, lat_max)`` [deg] of a track plus ``margin_deg`` (a track crossing 180 deg is not handled)."""
+    lon, lat = np.asarray(track.lon, float), np.asarray(track.lat, float)
+    return (float(np.floor(lon.min() - margin_deg)), float(np.ceil(lon.max() + margin_deg)),
+            float(max(-90.0, np.floor(lat.min() - margin_deg))), float(min(90.0, np.ceil(lat.max() + margin_deg))))
+
+
 def resolve_cruise(config: ScenarioConfig) -> ScenarioConfig:
-    """The resolved config: for a track, ``sampling.match_interval_s`` and ``trajectory.duration_h`` filled in.
+    """The resolved config: for a track, ``sampling.match_interval_s`` and ``trajectory.duration_h`` filled in,
+    and, for a geographically placed track on a grid without ``map.region``, the region
+    around the track (:func:`track_region`: the bounding box plus 1 deg, whole degrees).
 
     A config without a track is returned unchanged. Idempotent.
 
@@ -119,8 +132,12 @@ def resolve_cruise(config: ScenarioConfig) -> ScenarioConfig:
     interval = config.sampling.match_interval_s
     if interval == "auto":
         interval = data_match_interval(track, config.sampling.sample_rate_hz)
+    map_cfg = config.map
+    if map_cfg.region is None and map_cfg.source != "synthetic" and tc.track_placement == "geographic":
+        map_cfg = dataclasses.replace(map_cfg, region=track_region(track))
     return dataclasses.replace(
         config,
+        map=map_cfg,
         trajectory=dataclasses.replace(tc, duration_h=track.duration_s / 3600.0),
         sampling=dataclasses.replace(config.sampling, match_interval_s=float(interval)),
     )
