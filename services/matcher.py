@@ -165,6 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from gravnav.matchers.base import mark_coverage
     from gravnav.matchers.registry import make_matcher
     from gravnav.scenario.world import matcher_rng, matching_sampler_for
     from services.map_client import fetch_multiscale_map
@@ -221,6 +222,7 @@ def main(argv: list[str] | None = None) -> int:
                 t0 = time.perf_counter()
                 fix = matcher.reset(sample) if sample.k == 0 else matcher.step(sample)
                 ms = (time.perf_counter() - t0) * 1e3
+                mark_coverage(fix, maps)
                 if n_fixes == 0 and not fix_pub.wait_for_subscribers(FIRST_FIX_WAIT_S):
                     log_event(log, "no_fix_subscriber", logging.WARNING, waited_s=FIRST_FIX_WAIT_S)
                 fix_pub.put(fix_message(rt.stamper, label, fix, ms, *process.grav_stamp))

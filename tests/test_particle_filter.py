@@ -383,6 +383,7 @@ def test_missing_measurements(world, name):
 
 @pytest.mark.parametrize("name", NAMES)
 def test_all_particles_off_the_map(world, name):
+    """Off the map (the INS 1000 km away) the filter coasts on the INS increments and says so."""
     samples = list(world.samples[:40])
     jump = np.array([1e6, 0.0])
     opts = {"window": 20, "physics": False}
@@ -394,11 +395,12 @@ def test_all_particles_off_the_map(world, name):
     off = [dataclasses.replace(s, p_ins=s.p_ins + jump, delta_s=s.delta_s + (jump if i == 0 else 0.0))
            for i, s in enumerate(samples[30:])]
     f = m.step(off[0])
-    assert f.diagnostics["diverged"] and not f.diagnostics["on_map"]
-    np.testing.assert_allclose(f.position, prev.position + off[0].delta_s)
+    assert not f.diagnostics["on_map"] and not f.diagnostics["diverged"]
+    tol = 5.0 * np.sqrt(np.trace(off[0].Q_step)) + 1.0
+    assert np.hypot(*(f.position - (prev.position + off[0].delta_s))) < tol
     for s in off[1:]:
         f = m.step(s)
-        assert f.diagnostics["diverged"] and not f.diagnostics["on_map"]
+        assert not f.diagnostics["on_map"]
         assert np.all(np.isfinite(f.position)) and np.all(np.isfinite(f.covariance))
 
 

@@ -10,8 +10,8 @@
 ROW holds the seed means of rmse_m, final_m, max_m, p95_m, success_rate, the pooled
 step_ms_median / step_ms_p95, nees_mean and inside_95 where a covariance exists,
 diverged_runs (runs with any step flagged diverged), fixes (per run), no_map_fixes
-(fixes over all seeds whose matcher reported ``on_map = False``: coasting on the INS
-where the map has no coverage), bias (the datum-offset handling: none | mean | state,
+(fixes over all seeds at a position where the map has no value, diagnostic
+``no_map``: the matcher coasts on the INS there), bias (the datum-offset handling: none | mean | state,
 ALGORITHM.md §9) and bias_final_mgal (the seed mean of the last estimated offset, when
 the matcher estimates one), per_seed (one row per seed) and summary (mean, std,
 ci95_low, ci95_high per metric).

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gravnav.matchers.base import Fix
+from gravnav.matchers.base import Fix, mark_coverage
 from gravnav.matchers.registry import make_matcher
 from gravnav.metrics import consistency, horizontal_errors, summarize_errors
 from gravnav.sampling import MatchingSample
@@ -73,7 +73,7 @@ def run_case(world: World, case: Case, samples: list[MatchingSample]) -> Matcher
         t0 = time.perf_counter()
         fix = matcher.reset(sample) if i == 0 else matcher.step(sample)
         step_ms[i] = (time.perf_counter() - t0) * 1e3
-        fixes.append(fix)
+        fixes.append(mark_coverage(fix, world.maps))
     return MatcherRun(case.label, fixes, step_ms, getattr(matcher.config, "bias", None))
 
 
@@ -90,7 +90,7 @@ def score_run(run: MatcherRun, p_true: np.ndarray, *, score_from: int, success_r
     row["step_ms_median"] = float(np.nanmedian(steps)) if np.isfinite(steps).any() else float("nan")
     row["step_ms_p95"] = float(np.nanpercentile(steps, 95)) if np.isfinite(steps).any() else float("nan")
     row["diverged_steps"] = int(sum(bool(f.diagnostics.get("diverged", False)) for f in run.fixes))
-    row["no_map_fixes"] = int(sum(f.diagnostics.get("on_map") is False for f in run.fixes))
+    row["no_map_fixes"] = int(sum(bool(f.diagnostics.get("no_map", False)) for f in run.fixes))
     row["bias"] = run.bias_mode
     biases = [f.diagnostics.get("bias_mgal") for f in run.fixes]
     biases = [float(b) for b in biases if b is not None and np.isfinite(b)]

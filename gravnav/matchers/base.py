@@ -82,3 +82,17 @@ class Matcher(ABC):
     @abstractmethod
     def step(self, sample: MatchingSample) -> Fix:
         """Consume one matching sample and return the estimate at its time."""
+
+
+def mark_coverage(fix: Fix, maps) -> Fix:
+    """Add ``no_map`` [bool] to a fix's diagnostics: True where the map has no value at the fix position.
+
+    Called by whatever drives a matcher (the offline runner and the matcher service),
+    so every matcher, plugins included, says "no map" the same way; where it is True
+    the matcher is coasting on the INS (ALGORITHM.md §9, coverage gaps).
+    """
+    finest = maps.finest if hasattr(maps, "finest") else maps
+    p = np.asarray(fix.position, dtype=float)
+    fix.diagnostics["no_map"] = bool(not (np.isfinite(p).all() and np.isfinite(finest.interp(p))))
+    return fix
+

@@ -389,6 +389,11 @@ class Iccp(Matcher):
         z = self._window.z
         if np.isfinite(z).sum() < cfg.min_points:
             return self._fix(sample, matched=True, diag=diag)
+        # coverage at the predicted window (as TERCOM): without map values under most of it, coast
+        covered = np.isfinite(self._map.interp(W)) & np.isfinite(z)
+        if covered.sum() < max(cfg.min_points, 0.8 * np.isfinite(z).sum()):
+            diag["coverage_fraction"] = float(covered.sum() / max(int(np.isfinite(z).sum()), 1))
+            return self._fix(sample, matched=True, diag=diag)
         max_step = cfg.max_projection_cells * self._map.cell_size
         # a point whose contour is uncertain by more than R along its gradient carries no information
         gmin = max(cfg.min_gradient_mgal_per_km * 1e-3, cfg.measurement_sigma_mgal / R_s)
@@ -441,6 +446,8 @@ class Iccp(Matcher):
         s2 = max(cfg.measurement_sigma_mgal**2, float(np.mean(res[fin] ** 2)) if fin.any() else 0.0)
         if self._bias is not None and fin.any():
             self._bias.update(raw_mean, cfg.window * s2 / int(fin.sum()))
+        elif cfg.bias == "mean" and np.isfinite(raw_mean):
+            diag["bias_mgal"] = raw_mean
         P = endpoint_covariance(Y, gv, s2, P_ins, rotation=cfg.rotation)
         P = P + window_lag_factor(self._window.count) * np.asarray(sample.Q_step, dtype=float)
         if np.all(np.isfinite(P)):

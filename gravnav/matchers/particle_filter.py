@@ -73,7 +73,11 @@ Decisions beyond the text
   weights are degenerate, the cloud is redrawn from ``N(p_hat_{k-1} + Delta s_k,
   C_{k-1} + Q_k + sigma_r0^2 I)``, those outside ``R_k`` regenerated inside it,
   weights uniform; the fix is the INS-propagated estimate, ``diverged=True``.
-* A window with no finite z leaves the weights unchanged.
+* A window with no finite z leaves the weights unchanged, and so does a step where
+  fewer than half of the particles have map values under their whole window, or the
+  map has no value at the INS position (a coverage gap: weighting only the covered
+  particles would drag the cloud onto the gap's edge and hold it there); the filter
+  coasts on the INS increments there and reports ``on_map=False``.
 * The search region, ``A_bar`` and the A-term use the finest scale's suitability;
   A is clipped to [0, 1].
 """
@@ -87,6 +91,9 @@ import numpy as np
 
 from gravnav.conventions import KNOT
 from gravnav.matchers.bias import BIAS_MODES, BiasEstimator
+
+#: Below this fraction of particles with a finite likelihood the filter coasts (coverage gap).
+_MIN_COVERED_FRACTION = 0.5
 from gravnav.matchers.base import Fix, Matcher, MatcherConfig
 from gravnav.matchers.registry import register
 from gravnav.matchers.resampling import RESAMPLERS, get_resampler, log_sum_exp
@@ -577,6 +584,12 @@ class ParticleFilter(Matcher):
 
         # 4.-5. residuals and weights
         loglik = self._log_likelihood(c, slot, A_bars, A_p)
+        ins_on_map = bool(np.isfinite(self._scales[-1].interp(p_ins)))
+        if loglik is not None and (not ins_on_map or np.isfinite(loglik).mean() < _MIN_COVERED_FRACTION):
+            # most of the cloud has no map under its window (a coverage gap): coast, do not let
+            # the few covered particles pull the estimate onto the gap's edge
+            loglik = None
+            on_map = False
         diverged = False
         if loglik is not None:
             log_w = self._log_w + loglik

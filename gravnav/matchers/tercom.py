@@ -474,6 +474,13 @@ class Tercom(Matcher):
         n_needed = max(int(math.ceil(cfg.min_valid_fraction * n_z - 1e-9)), cfg.min_samples)
 
         W = self._window.positions(self._p)
+        # coverage at the predicted window: where the map has no values there (a gap, the
+        # map's edge), offsets that pull the window onto covered ground would "match" by
+        # coverage alone; coast on the INS instead
+        covered = np.isfinite(self._map.interp(W)) & np.isfinite(z)
+        if covered.sum() < n_needed:
+            diag["coverage_fraction"] = float(covered.sum() / max(n_z, 1))
+            return self._fix(sample, matched=True, diag=diag, cov=cov_out)
         h = min(cfg.grid_step_m or self._map.cell_size, 0.5 * R)
         coarse = lattice_offsets(h, R)
         # keep the total correction inside the INS disc |p_pred + o - p_ins| <= R
@@ -527,6 +534,10 @@ class Tercom(Matcher):
         else:
             self._P = np.array(sample.P_ins, dtype=float)
             cov_out = None
+        if cfg.removes_mean and self._bias is None:  # the window's offset at the match, reported
+            r = z - self._map.interp(W + best)
+            if np.isfinite(r).any():
+                diag["bias_mgal"] = float(np.nanmean(r))
         diag.update(
             on_map=True,
             updated=True,
