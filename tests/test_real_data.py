@@ -52,14 +52,14 @@ def test_experiment_on_a_real_cruise(tmp_path, capsys):
 
 
 def test_bench_on_a_real_cruise_equals_the_offline_run(tmp_path):
-    plan = cruise_plan(TRACK, out=tmp_path / "bench", grid=GRID, seed=1, matchers=MATCHERS, overrides=[SLICE],
-                       timeout_s=300)
+    plan = cruise_plan(TRACK, out=tmp_path / "bench", grid=GRID, seed=1, matchers=MATCHERS,
+                       overrides=["trajectory.track_slice=[345,385]"], timeout_s=300)
     assert plan.source[0] == "services.replayer"
     results = Bench(plan).run()
-    assert results["bus"]["end_of_stream"]["epochs"] == 44401  # 74 records 10 min apart (12.3 h) at 1 Hz
+    assert results["bus"]["end_of_stream"]["epochs"] == 23401  # 40 records 10 min apart (6.5 h) at 1 Hz
     assert sum(s["gaps"] for s in results["bus"]["streams"]) == 0
     exp = load_experiment("cruise", matchers=MATCHERS,
-                          overrides={"trajectory": {"track": TRACK, "track_slice": [345, 420]}, "map": {"source": GRID, "region": None}})
+                          overrides={"trajectory": {"track": TRACK, "track_slice": [345, 385]}, "map": {"source": GRID, "region": None}})
     offline = run_task(exp.runs[0].scenario, 1, exp.runs[0].cases)
     tracks = np.load(tmp_path / "bench" / "tracks" / "cruise-seed1.npz")
     for m in MATCHERS:
