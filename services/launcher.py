@@ -124,6 +124,7 @@ class BenchPlan:
     wrap: dict[str, list[str]] = field(default_factory=dict)
     remote: list[str] = field(default_factory=list)
     scenario: object = None  # the resolved ScenarioConfig when known (progress display)
+    on_started: object = None  # optional callable(bench) run right after `start` is sent (fault-injection tests)
     foxglove: bool = False
 
 
@@ -267,6 +268,8 @@ class Bench:
                 t_stream = time.monotonic()
                 control.put(rt.stamper.make(Control, command="start", detail={}))
                 log_event(_log, "started", run=p.run_id, ready_s=f"{ready_s:.2f}")
+                if p.on_started is not None:
+                    p.on_started(self)
                 while not self.evaluator_done.wait(0.25):
                     if rt.stop_requested.is_set():
                         raise KeyboardInterrupt
