@@ -39,9 +39,14 @@ from services.common import ServiceRuntime, add_zenoh_args, log_event, setup_log
 
 
 class FixBook:
-    """Thread-safe store of the truth stream and every matcher's fixes of one run."""
+    """Thread-safe store of the truth stream and every matcher's fixes of one run.
 
-    def __init__(self):
+    Only the truth at the run's matching-sample times (``sample_t_ns``) is kept, so the
+    store grows with the fixes, not with the 1 Hz stream.
+    """
+
+    def __init__(self, sample_t_ns: set[int] | None = None):
+        self.sample_t_ns = sample_t_ns
         self.lock = threading.Lock()
         self.truth: dict[int, np.ndarray] = {}
         self.fixes: dict[str, list[Fix]] = {}
@@ -56,6 +61,8 @@ class FixBook:
     def add_truth(self, msg: Truth) -> list[Fix]:
         """Store a truth sample; return the pending fixes it lets us score."""
         with self.lock:
+            if self.sample_t_ns is not None and msg.t_ns not in self.sample_t_ns:
+                return []
             self.truth[msg.t_ns] = msg.position
             ready = []
             for label, fixes in self.pending.items():
@@ -231,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
         labels = [m for m in args.matchers.split(",") if m] if args.matchers else list(info.matchers)
         world = build_world(scenario_from_run_info(info), info.seed)
         samples = world.matching_samples()
-        book = FixBook()
+        book = FixBook({int(round(s.t * 1e9)) for s in samples})
         metrics_pub = rt.publisher(keys.metrics(args.run))
         status_pub = rt.publisher(keys.status(args.run, "evaluator"))
         activity = {"t": time.monotonic(), "first_ns": None}

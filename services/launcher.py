@@ -59,6 +59,62 @@ def wait_tcp(host: str, port: int, timeout_s: float) -> bool:
     return False
 
 
+def rss_mb(pid: int) -> float | None:
+    """Resident set size of process ``pid`` [MB] (Linux ``/proc``), None if unreadable."""
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
+class RssMonitor:
+    """Memory of every child over the stream [MB]: sampled about once a second.
+
+    ``summary()`` gives per child the RSS at the start of the stream, half-way, at
+    the end of the source's stream (before the evaluator draws its plots) and the
+    largest seen.
+    """
+
+    def __init__(self):
+        self.series: dict[str, list[tuple[float, float]]] = {}
+        self.end_of_stream: dict[str, float] = {}
+        self._t = 0.0
+        self._lock = threading.Lock()
+
+    def sample(self, children, *, every_s: float = 0.0, end_of_stream: bool = False) -> None:
+        now = time.monotonic()
+        with self._lock:
+            if every_s and now - self._t < every_s:
+                return
+            self._t = now
+            for c in children:
+                if c.proc is None or c.proc.poll() is not None:
+                    continue
+                mb = rss_mb(c.proc.pid)
+                if mb is None:
+                    continue
+                self.series.setdefault(c.name, []).append((now, mb))
+                if end_of_stream:
+                    self.end_of_stream[c.name] = mb
+
+    def summary(self) -> dict:
+        out = {}
+        with self._lock:
+            for name, pts in self.series.items():
+                t = [p[0] for p in pts]
+                t_end = t[-1]
+                mid_t = t[0] + 0.5 * (t_end - t[0])
+                mid = min(pts, key=lambda p: abs(p[0] - mid_t))[1]
+                out[name] = {"start": round(pts[0][1], 1), "mid": round(mid, 1),
+                             "end_of_stream": round(self.end_of_stream.get(name, pts[-1][1]), 1),
+                             "end": round(pts[-1][1], 1), "max": round(max(p[1] for p in pts), 1)}
+        return out
+
+
 @dataclass
 class Child:
     """One child process of the bench."""
@@ -141,6 +197,7 @@ class Bench:
         self.evaluator_done = threading.Event()
         self.recorder_done = threading.Event()
         self.statuses: dict[str, ServiceStatus] = {}
+        self.rss = RssMonitor()
 
     @property
     def all_labels(self) -> list[str]:
@@ -266,11 +323,13 @@ class Bench:
                 if not control.wait_for_subscribers(10.0):
                     raise BenchError("no service subscribed to the control key")
                 t_stream = time.monotonic()
+                self.rss.sample(self.children)  # memory of every service at the start of the stream
                 control.put(rt.stamper.make(Control, command="start", detail={}))
                 log_event(_log, "started", run=p.run_id, ready_s=f"{ready_s:.2f}")
                 if p.on_started is not None:
                     p.on_started(self)
                 while not self.evaluator_done.wait(0.25):
+                    self.rss.sample(self.children, every_s=1.0)
                     if rt.stop_requested.is_set():
                         raise KeyboardInterrupt
                     self.check_children(during="running")
@@ -279,6 +338,7 @@ class Bench:
                     if time.monotonic() - t_stream > p.timeout_s:
                         raise BenchError(f"the run did not finish within {p.timeout_s:.0f} s (logs in {p.out / 'logs'})")
                 stream_s = time.monotonic() - t_stream
+                self.rss.sample(self.children)  # and at its end
                 if self.live:
                     self.live(self, final=True)
                 control.put(rt.stamper.make(Control, command="shutdown", detail={}))
@@ -300,6 +360,7 @@ class Bench:
             "session_mcap": str(p.out / "session.mcap"),
             "recorder": dict(rec.detail) if rec else None,
             "exit_codes": exit_codes,
+            "rss_mb": self.rss.summary(),
         }
         path.write_text(json.dumps(results, indent=2) + "\n")
         from gravnav.experiment.report import write_report
@@ -313,6 +374,8 @@ class Bench:
 
     def _on_status(self, msg: ServiceStatus) -> None:
         self.statuses[msg.service] = msg
+        if msg.service in ("simulator", "replayer") and msg.state == "done":
+            self.rss.sample(self.children, end_of_stream=True)
         if msg.service == "evaluator" and msg.state in ("done", "error"):
             self.evaluator_done.set()
         if msg.service == "recorder" and msg.state in ("done", "error"):
