@@ -1,4 +1,4 @@
-"""Per-step time and peak memory of the particle filters (``pf``, ``pc-mapf-gm``; ALGORITHM.md §5, §7).
+"""Per-step time and peak memory of the particle filters (``pf``, ``pc-mapf-gm``, ``mpf``; ALGORITHM.md §5, §7).
 
 Run: ``python -m benchmarks.bench_particle_filter [--ns 200,1000] [--json OUT]``.
 
@@ -58,7 +58,7 @@ def _run(name: str, n: int, maps, samples, n_steps: int, trace: bool) -> tuple[l
     if trace:
         tracemalloc.start()
     m = make_matcher(name, maps, np.random.default_rng(1), {"n_particles": n})
-    L = m.config.window
+    L = getattr(m.config, "window", 60)  # mpf has no window: time it after the same warm-up
     m.reset(samples[0])
     for s in samples[1 : L - 1]:
         m.step(s)
@@ -74,7 +74,7 @@ def _run(name: str, n: int, maps, samples, n_steps: int, trace: bool) -> tuple[l
     return times, peak
 
 
-def time_particle_filters(ns=(200, 1000, 10000, 100000), names=("pf", "pc-mapf-gm"), n_steps: int | None = None) -> dict:
+def time_particle_filters(ns=(200, 1000, 10000, 100000), names=("pf", "pc-mapf-gm", "mpf"), n_steps: int | None = None) -> dict:
     """Median / p95 per-step time [ms] and peak memory [MB] per filter and particle count.
 
     Returns

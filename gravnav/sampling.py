@@ -68,6 +68,12 @@ class MatchingSample:
         INS speed over ground over the interval [m/s].
     dt : float
         Interval since the previous matching sample [s] (``match_interval`` at k = 0).
+    Phi_ins, Q_ins : ndarray, shape (12, 12), or None
+        The belief INS error model's transition and process noise of the whole
+        error state over the interval (identity and zero at k = 0); for filters that
+        carry the INS error state (``gravnav.matchers.mpf``).
+    P_ins_full : ndarray, shape (12, 12), or None
+        The belief model's covariance of the whole INS error state at ``t``.
     """
 
     k: int
@@ -79,6 +85,9 @@ class MatchingSample:
     z: float
     speed: float
     dt: float
+    Phi_ins: np.ndarray | None = None
+    Q_ins: np.ndarray | None = None
+    P_ins_full: np.ndarray | None = None
 
 
 class MatchingSampler:
@@ -132,6 +141,7 @@ class MatchingSampler:
         return self._propagator
 
     def _emit(self, epoch: RawEpoch, *, z, delta_s, Q_step, speed, dt) -> MatchingSample:
+        Phi_ins, Q_ins = self._propagator.interval_transition()
         sample = MatchingSample(
             k=self._k,
             t=float(epoch.t),
@@ -142,6 +152,9 @@ class MatchingSampler:
             z=float(z),
             speed=float(speed),
             dt=float(dt),
+            Phi_ins=Phi_ins,
+            Q_ins=Q_ins,
+            P_ins_full=self._propagator.P_full,
         )
         self._k += 1
         self._last_t = float(epoch.t)

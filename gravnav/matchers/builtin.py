@@ -5,3 +5,4 @@ from gravnav.matchers import tercom  # noqa: F401
 from gravnav.matchers import iccp  # noqa: F401
 from gravnav.matchers import sitan  # noqa: F401
 from gravnav.matchers import particle_filter  # noqa: F401
+from gravnav.matchers import mpf  # noqa: F401

@@ -556,12 +556,25 @@ class InsCovariancePropagator:
         self._P = Phi @ self._P @ Phi.T + Qd
         self._P = 0.5 * (self._P + self._P.T)
         self._C = Phi @ self._C
+        self._Phi_int = Phi @ self._Phi_int
+        self._Q_int = Phi @ self._Q_int @ Phi.T + Qd
         self._t += float(dt)
 
     def mark(self) -> None:
         """Start a new increment at the current time."""
         self._P_mark_pp = self._P[POS, POS].copy()
         self._C = self._P[:, POS].copy()
+        self._Phi_int = np.eye(N_STATES)
+        self._Q_int = np.zeros((N_STATES, N_STATES))
+
+    def interval_transition(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(Phi, Q)`` of the full error state since the last :meth:`mark`, shapes (12, 12).
+
+        ``x_now = Phi x_mark + w``, ``w ~ N(0, Q)``: the belief model's composed
+        discretization over the interval (used by filters that carry the whole
+        INS error state, e.g. the marginalized particle filter).
+        """
+        return self._Phi_int.copy(), 0.5 * (self._Q_int + self._Q_int.T)
 
     def increment_covariance(self) -> np.ndarray:
         """``Cov(dp_now - dp_mark)``, shape (2, 2) [m^2]."""

@@ -1,0 +1,319 @@
+r"""``mpf``: a marginalized (Rao-Blackwellized) particle filter over the whole INS error state.
+
+State (ALGORITHM.md §2 error model, the filter's *own* belief copy, carried by the
+matching samples as ``Phi_ins, Q_ins``; plus the map-error and datum states)::
+
+    x^n = dp                       horizontal INS position error [m] (particles)
+    x^l = [dv, phi, b_g, b_a,      the other 10 INS error states,
+           e_map,                  the map error at the vehicle, first-order Gauss-Markov along track,
+           b]                      the datum offset (random walk; fixed at 0 with bias = "none")
+
+The true position is ``p = p_INS - dp``, the matching-sample measurement
+
+.. math::
+
+    z_k = m(p_{INS,k} - dp_k) + e_{map,k} + b_k + v_k,  \qquad v_k \sim N(0, \sigma_v^2),
+    \quad \sigma_v = \sigma_g / \sqrt{\Delta t_k \cdot 1\,\mathrm{Hz}},
+
+is nonlinear in ``x^n`` only and linear in ``x^l`` (``C = [0 ... 0, 1, 1]``), so every
+particle carries a Kalman filter of ``x^l`` whose covariance ``P`` is the same for all
+particles (Schön, Gustafsson & Nordlund 2005, *Marginalized particle filters for mixed
+linear/nonlinear state-space models*, Algorithm 1). Per matching sample k:
+
+1. *Time update* over the interval with the full linear-Gaussian transition
+   ``x_{k} = A x_{k-1} + w``, ``A = [[A_nn, A_nl], [A_ln, A_ll]]`` (blocks of ``Phi_ins``,
+   ``a = exp(-d_k / l_map)`` for the map error, 1 for the bias) and ``Q`` (``Q_ins``,
+   ``sigma_map^2 (1 - a^2)``, ``q_b^2``):
+
+   * particles: ``dp_i ~ N(A_nn dp_i + A_nl xl_i, A_nl P A_nl^T + Q_n)``;
+   * their Kalman filters, with ``eta_i = dp_i,new - A_nn dp_i`` as a measurement of
+     ``x^l`` (decorrelated: ``A_bar = A_ll - Q_ln Q_n^-1 A_nl``,
+     ``Q_bar = Q_l - Q_ln Q_n^-1 Q_nl``, ``N = A_nl P A_nl^T + Q_n``,
+     ``L = A_bar P A_nl^T N^-1``):
+     ``xl_i <- A_bar xl_i + A_ln dp_i + Q_ln Q_n^-1 eta_i + L (eta_i - A_nl xl_i)``,
+     ``P <- A_bar P A_bar^T + Q_bar - L N L^T``.
+
+2. *Measurement update*: ``S = C P C^T + sigma_v^2`` (shared),
+   ``nu_i = z - m(p_INS - dp_i) - C xl_i``, ``log w_i += -nu_i^2 / (2 S)``;
+   ``K = P C^T / S``, ``xl_i += K nu_i``, ``P -= K S K^T``.
+3. *Resample* (systematic) when ``N_eff < threshold N``, with a small roughening of
+   ``dp`` (``roughening_cells`` map cells, default 0: the particles' own spread
+   comes from ``P`` through step 1, so this only guards against impoverishment).
+4. *Estimate*: ``p = p_INS - sum_i w_i dp_i`` and the weighted covariance of ``dp``.
+
+Physics gate (ALGORITHM.md §5 step 3): a particle whose position moved more than
+``jump_factor v_max dt`` from its previous one is pulled back (``physics``, default on).
+Suitability (``suitability`` on, default off): ``log w_i += eta log(eps + A(p_i))``.
+Coverage: where the map has no value at the INS position or under most particles the
+filter coasts (steps 1 and 4 only) and says ``on_map = False``.
+
+Divergence monitor: the normalized innovation squared of the weighted innovation,
+``NIS_k = nu_bar^2 / (S + Var_w(nu))``, averaged over the last ``nis_window`` samples;
+above ``nis_threshold`` the filter is re-initialized around the INS (``P_INS``) and
+reports ``reinitialized = True``.
+
+Innovation-based tuning (bounded): the measurement variance is scaled by
+``r_scale``, a running mean of ``NIS`` clipped to ``[1, r_scale_max]``, so a map or a
+gravimeter worse than the model says widens the likelihood instead of collapsing it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from gravnav.conventions import KNOT
+from gravnav.matchers.base import Fix, Matcher, MatcherConfig
+from gravnav.matchers.registry import register
+from gravnav.matchers.resampling import RESAMPLERS, log_sum_exp
+from gravnav.sampling import MatchingSample
+
+_N_INS = 12
+_NL = _N_INS - 2 + 2  # linear states: 10 INS + map error + bias
+
+
+@dataclass(frozen=True, kw_only=True)
+class MpfConfig(MatcherConfig):
+    """Settings of the marginalized particle filter (see the module docstring).
+
+    Parameters
+    ----------
+    n_particles : int
+        N [-].
+    map_error_sigma_mgal, map_error_correlation_m : float
+        Gauss-Markov map error: standard deviation [mGal] and correlation length along track [m].
+    gravimeter_sigma_mgal : float
+        Raw 1 Hz gravimeter noise [mGal] (averaged over the interval).
+    bias : {"none", "state"}
+        Datum offset: fixed at 0, or estimated (prior ``bias_sigma0_mgal``, random walk
+        ``bias_process_sigma_mgal`` per sample).
+    resample_threshold : float
+        Resample when N_eff < threshold N [-].
+    roughening_cells : float
+        Roughening of dp at resampling [map cells].
+    physics, jump_factor, max_speed_kn :
+        The jump gate of ALGORITHM.md §5 step 3.
+    suitability, eta, eps_A :
+        The suitability term of the weights (off by default).
+    nis_window, nis_threshold : int, float
+        Divergence monitor: mean NIS over the window above the threshold re-initializes.
+    r_scale_max : float
+        Bound of the innovation-based scaling of the measurement variance [-].
+    """
+
+    n_particles: int = 1000
+    map_error_sigma_mgal: float = 1.0
+    map_error_correlation_m: float = 5000.0
+    gravimeter_sigma_mgal: float = 0.5
+    bias: str = "none"
+    bias_sigma0_mgal: float = 10.0
+    bias_process_sigma_mgal: float = 0.05
+    resample_threshold: float = 0.5
+    roughening_cells: float = 0.0
+    physics: bool = True
+    jump_factor: float = 1.2
+    max_speed_kn: float = 6.0
+    suitability: bool = False
+    eta: float = 0.45
+    eps_A: float = 0.02
+    nis_window: int = 20
+    nis_threshold: float = 9.0
+    r_scale_max: float = 25.0
+
+    def __post_init__(self):
+        def need(ok, field, what):
+            if not ok:
+                raise ValueError(f"{field} must be {what}, got {getattr(self, field)!r}")
+
+        need(isinstance(self.n_particles, int) and self.n_particles >= 2, "n_particles", "an integer >= 2")
+        for f in ("map_error_sigma_mgal", "map_error_correlation_m", "gravimeter_sigma_mgal", "bias_sigma0_mgal",
+                  "jump_factor", "max_speed_kn", "nis_threshold", "eps_A"):
+            need(math.isfinite(getattr(self, f)) and getattr(self, f) > 0, f, "> 0")
+        for f in ("bias_process_sigma_mgal", "roughening_cells", "eta"):
+            need(math.isfinite(getattr(self, f)) and getattr(self, f) >= 0, f, ">= 0")
+        need(self.bias in ("none", "state"), "bias", "'none' or 'state'")
+        need(0 <= self.resample_threshold <= 1, "resample_threshold", "in [0, 1]")
+        need(isinstance(self.nis_window, int) and self.nis_window >= 2, "nis_window", "an integer >= 2")
+        need(self.r_scale_max >= 1, "r_scale_max", ">= 1")
+
+
+def _sym(M: np.ndarray) -> np.ndarray:
+    return 0.5 * (M + M.T)
+
+
+@register
+class MarginalizedParticleFilter(Matcher):
+    """Marginalized particle filter over the whole INS error state, the map error and the datum (gravnav's own)."""
+
+    name = "mpf"
+    config_type = MpfConfig
+
+    def __init__(self, config: MpfConfig, maps, rng: np.random.Generator):
+        super().__init__(config, maps, rng)
+        self._map = maps.finest if hasattr(maps, "finest") else maps
+        self._suit = maps.suitability[-1] if config.suitability and hasattr(maps, "suitability") else None
+        self._resample = RESAMPLERS["systematic"]
+        self._C = np.zeros(_NL)
+        self._C[-2] = 1.0
+        self._C[-1] = 1.0
+
+    # ------------------------------------------------------------------ init
+    def _initialize(self, sample: MatchingSample, P0_ins: np.ndarray | None) -> None:
+        cfg = self.config
+        N = cfg.n_particles
+        P_ins = np.asarray(sample.P_ins, dtype=float)
+        if P0_ins is None:  # no full prior: the position block from P_INS, the rest uncorrelated and small
+            P0_ins = np.zeros((_N_INS, _N_INS))
+            P0_ins[:2, :2] = P_ins
+            P0_ins[2:, 2:] = np.diag(np.full(_N_INS - 2, 1e-12))
+        Pnn, Pnl, Pll = P0_ins[:2, :2], P0_ins[:2, 2:], P0_ins[2:, 2:]
+        Lc = np.linalg.cholesky(_sym(Pnn) + 1e-9 * np.eye(2))
+        dp = self.rng.standard_normal((N, 2)) @ Lc.T
+        G = np.linalg.solve(Pnn + 1e-9 * np.eye(2), Pnl).T  # (10, 2): E[x_ins_rest | dp] = G dp
+        self._xl = np.zeros((N, _NL))
+        self._xl[:, : _N_INS - 2] = dp @ G.T
+        P = np.zeros((_NL, _NL))
+        P[: _N_INS - 2, : _N_INS - 2] = _sym(Pll - G @ Pnl)
+        P[-2, -2] = cfg.map_error_sigma_mgal**2
+        P[-1, -1] = cfg.bias_sigma0_mgal**2 if cfg.bias == "state" else 1e-12
+        self._P = P
+        self._dp = dp
+        self._log_w = np.full(N, -math.log(N))
+        self._nis: list[float] = []
+        self._r_scale = 1.0
+
+    def reset(self, sample: MatchingSample) -> Fix:
+        self._initialize(sample, sample.P_ins_full)
+        self._reinits = 0
+        return self._update_and_fix(sample)
+
+    # ------------------------------------------------------------------ steps
+    def _blocks(self, sample: MatchingSample):
+        cfg = self.config
+        Phi = sample.Phi_ins if sample.Phi_ins is not None else np.eye(_N_INS)
+        Qi = sample.Q_ins if sample.Q_ins is not None else np.zeros((_N_INS, _N_INS))
+        d = float(np.hypot(*np.asarray(sample.delta_s, dtype=float)))
+        a = math.exp(-d / cfg.map_error_correlation_m)
+        A = np.zeros((2 + _NL, 2 + _NL))
+        A[:_N_INS, :_N_INS] = Phi
+        A[-2, -2] = a
+        A[-1, -1] = 1.0
+        Q = np.zeros_like(A)
+        Q[:_N_INS, :_N_INS] = Qi
+        Q[-2, -2] = cfg.map_error_sigma_mgal**2 * (1.0 - a * a)
+        Q[-1, -1] = cfg.bias_process_sigma_mgal**2 if cfg.bias == "state" else 0.0
+        return A, _sym(Q)
+
+    def _time_update(self, sample: MatchingSample) -> int:
+        cfg = self.config
+        A, Q = self._blocks(sample)
+        Ann, Anl, Aln, All = A[:2, :2], A[:2, 2:], A[2:, :2], A[2:, 2:]
+        Qn, Qnl, Qln, Ql = Q[:2, :2], Q[:2, 2:], Q[2:, :2], Q[2:, 2:]
+        Qn = Qn + 1e-6 * np.eye(2)  # [m^2] keeps Q_n invertible over zero-length intervals
+        P = self._P
+        N_cov = _sym(Anl @ P @ Anl.T + Qn)
+        mean = self._dp @ Ann.T + self._xl @ Anl.T
+        L_chol = np.linalg.cholesky(N_cov)
+        new_dp = mean + self.rng.standard_normal(self._dp.shape) @ L_chol.T
+        n_clip = 0
+        if cfg.physics:
+            # the true position moves by delta_s - (dp_new - dp); pull back jumps beyond the gate
+            r_max = cfg.jump_factor * cfg.max_speed_kn * KNOT * float(sample.dt)
+            ds = np.asarray(sample.delta_s, dtype=float)
+            move = ds[None, :] - (new_dp - self._dp)
+            dist = np.hypot(move[:, 0], move[:, 1])
+            over = dist > r_max
+            if over.any():
+                move[over] *= (r_max / dist[over])[:, None]
+                new_dp[over] = self._dp[over] + ds[None, :] - move[over]
+                n_clip = int(over.sum())
+        eta = new_dp - self._dp @ Ann.T
+        Qn_inv = np.linalg.inv(Qn)
+        D = Qln @ Qn_inv  # (12, 2)
+        A_bar = All - D @ Anl
+        Q_bar = _sym(Ql - D @ Qnl)
+        Lg = A_bar @ P @ Anl.T @ np.linalg.inv(N_cov)
+        self._xl = (self._xl @ A_bar.T + self._dp @ Aln.T + eta @ D.T + (eta - self._xl @ Anl.T) @ Lg.T)
+        self._P = _sym(A_bar @ P @ A_bar.T + Q_bar - Lg @ N_cov @ Lg.T)
+        self._dp = new_dp
+        return n_clip
+
+    def _update_and_fix(self, sample: MatchingSample, n_clip: int = 0) -> Fix:
+        cfg = self.config
+        N = cfg.n_particles
+        p_ins = np.asarray(sample.p_ins, dtype=float)
+        pos = p_ins[None, :] - self._dp
+        z = float(sample.z)
+        m = self._map.interp(pos)
+        finite = np.isfinite(m)
+        ins_on_map = bool(np.isfinite(self._map.interp(p_ins)))
+        on_map = ins_on_map and finite.mean() >= 0.5
+        sigma_v2 = cfg.gravimeter_sigma_mgal**2 / max(1.0, float(sample.dt))
+        diag: dict = {"on_map": on_map, "reinitialized": False, "resampled": False, "physics_clipped": n_clip,
+                      "diverged": False}
+        updated = False
+        if math.isfinite(z) and on_map:
+            C = self._C
+            S = float(C @ self._P @ C) + sigma_v2 * self._r_scale
+            nu = z - np.where(finite, m, 0.0) - self._xl @ C
+            loglik = np.where(finite, -0.5 * nu * nu / S, -np.inf)
+            if self._suit is not None and cfg.eta > 0:
+                A_p = np.nan_to_num(np.clip(self._suit.interp(pos), 0.0, 1.0), nan=0.0)
+                loglik = loglik + cfg.eta * np.log(cfg.eps_A + A_p)
+            log_w = self._log_w + loglik
+            lse = log_sum_exp(log_w)
+            if np.isfinite(lse):
+                w_prior = np.exp(self._log_w - log_sum_exp(self._log_w))
+                nu_f = np.where(finite, nu, 0.0)
+                nu_bar = float(w_prior @ nu_f)
+                var_nu = float(w_prior @ (nu_f - nu_bar) ** 2)
+                nis = nu_bar * nu_bar / (S + var_nu)
+                self._nis.append(nis)
+                self._nis = self._nis[-cfg.nis_window :]
+                self._r_scale = float(np.clip(np.mean(self._nis), 1.0, cfg.r_scale_max))
+                self._log_w = log_w - lse
+                K = self._P @ C / S
+                self._xl = self._xl + np.where(finite, nu, 0.0)[:, None] * K[None, :]
+                self._P = _sym(self._P - np.outer(K, K) * S)
+                updated = True
+                diag["nis"] = nis
+            else:
+                diag["diverged"] = True
+        w = np.exp(self._log_w)
+        n_eff = float(1.0 / np.dot(w, w))
+        if updated and n_eff < cfg.resample_threshold * N:
+            idx = self._resample(w, self.rng)
+            self._dp = self._dp[idx]
+            self._xl = self._xl[idx]
+            if cfg.roughening_cells > 0:
+                self._dp = self._dp + cfg.roughening_cells * self._map.cell_size * self.rng.standard_normal(self._dp.shape)
+            self._log_w = np.full(N, -math.log(N))
+            w = np.full(N, 1.0 / N)
+            diag["resampled"] = True
+        mean_dp = w @ self._dp
+        d = self._dp - mean_dp
+        cov = _sym((d * w[:, None]).T @ d)
+        nis_mean = float(np.mean(self._nis)) if self._nis else float("nan")
+        if len(self._nis) >= cfg.nis_window and nis_mean > cfg.nis_threshold:
+            self._initialize(sample, sample.P_ins_full)  # diverged: re-initialize around the INS
+            self._reinits += 1
+            mean_dp, cov = np.zeros(2), np.asarray(sample.P_ins, dtype=float).copy()
+            diag["reinitialized"] = True
+        xl_mean = w @ self._xl if not diag["reinitialized"] else np.zeros(_NL)
+        diag.update(
+            n_eff=n_eff,
+            nis_mean=nis_mean,
+            r_scale=self._r_scale,
+            map_error_mgal=float(xl_mean[-2]),
+            reinitializations=self._reinits,
+        )
+        if cfg.bias == "state":
+            diag["bias_mgal"] = float(xl_mean[-1])
+            diag["bias_sigma_mgal"] = float(math.sqrt(max(self._P[-1, -1], 0.0)))
+        return Fix(k=sample.k, t=sample.t, position=p_ins - mean_dp, covariance=cov, matched=True, diagnostics=diag)
+
+    def step(self, sample: MatchingSample) -> Fix:
+        n_clip = self._time_update(sample)
+        return self._update_and_fix(sample, n_clip)

@@ -1,0 +1,84 @@
+"""The marginalized particle filter ``mpf`` (gravnav's own matcher, issue 8): first checks.
+
+The full targets of issue 8 (>= 10 seeds within 1.5x the PCRLB on every preset, the
+datum test, real cruises) are measured by ``gravnav experiment``; these tests pin the
+behaviour: it is registered, reproducible, consistent, better than the INS on the
+paper's world, honest on a flat map, and it carries the INS error state.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gravnav.experiment.bound import accuracy_bounds
+from gravnav.matchers.registry import available, make_config, make_matcher
+from gravnav.scenario.config import load_scenario
+from gravnav.scenario.world import build_world, matcher_rng
+
+
+def _run(world, samples, options=None, seed=0):
+    m = make_matcher("mpf", world.maps, matcher_rng(seed, "mpf"), options or {})
+    return [m.reset(s) if i == 0 else m.step(s) for i, s in enumerate(samples)]
+
+
+@pytest.fixture(scope="module")
+def paper_world():
+    world = build_world(load_scenario("paper-sim"), 0)
+    samples = world.matching_samples()
+    return world, samples, world.truth_at(np.array([s.t for s in samples]))
+
+
+def test_registered_with_a_validated_config():
+    assert "mpf" in available()
+    assert make_config("mpf", {"bias": "state"}).bias == "state"
+    for bad in ({"bias": "mean"}, {"n_particles": 1}, {"map_error_sigma_mgal": 0.0}, {"resample_threshold": 2.0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            make_config("mpf", bad)
+
+
+def test_the_samples_carry_the_belief_error_state_transition(paper_world):
+    _, samples, _ = paper_world
+    s = samples[10]
+    assert s.Phi_ins.shape == (12, 12) and s.Q_ins.shape == (12, 12) and s.P_ins_full.shape == (12, 12)
+    np.testing.assert_allclose(s.P_ins_full, s.P_ins_full.T)
+    assert np.linalg.eigvalsh(s.P_ins_full).min() > -1e-9 and np.linalg.eigvalsh(s.Q_ins).min() > -1e-9
+    assert np.allclose(samples[0].Phi_ins, np.eye(12)) and not np.allclose(s.Phi_ins, np.eye(12))
+
+
+def test_reproducible_and_better_than_ins_near_the_bound(paper_world):
+    world, samples, truth = paper_world
+    a, b = _run(world, samples), _run(world, samples)
+    np.testing.assert_array_equal(np.array([f.position for f in a]), np.array([f.position for f in b]))
+    pos = np.array([f.position for f in a])
+    err = np.hypot(*(pos - truth).T)[59:]
+    ins = np.hypot(*(np.array([s.p_ins for s in samples]) - truth).T)[59:]
+    rmse, rmse_ins = float(np.sqrt(np.mean(err**2))), float(np.sqrt(np.mean(ins**2)))
+    bound = accuracy_bounds(world, samples, score_from=59)["pcrlb_rmse_m"]
+    cov = np.array([f.covariance for f in a])[59:]
+    d = (pos - truth)[59:]
+    nees = float(np.mean([x @ np.linalg.solve(c, x) for x, c in zip(d, cov)])) / 2.0
+    print(f"paper-sim seed 0: mpf RMSE {rmse:.0f} m, INS {rmse_ins:.0f} m, PCRLB {bound:.0f} m, NEES/2 {nees:.2f}")
+    assert rmse < 0.5 * rmse_ins
+    assert rmse < 2.0 * bound
+    assert 0.3 < nees < 3.0
+
+
+def test_a_flat_map_leaves_the_covariance_honest():
+    """Nothing to match: the filter must not shrink its covariance below the INS drift."""
+    world = build_world(load_scenario("flat", {"trajectory": {"duration_h": 3}}), 0)
+    samples = world.matching_samples()
+    fixes = _run(world, samples)
+    last, ins_last = fixes[-1].covariance, samples[-1].P_ins
+    print(f"flat map: mpf sigma {np.sqrt(np.trace(last)):.0f} m vs INS {np.sqrt(np.trace(ins_last)):.0f} m")
+    assert np.trace(last) > 0.25 * np.trace(ins_last)
+    assert np.isfinite(np.array([f.position for f in fixes])).all()
+
+
+def test_a_datum_offset_is_estimated_with_bias_state():
+    world = build_world(load_scenario("strong", {"trajectory": {"duration_h": 3}, "world": {"datum_offset_mgal": 15.0}}), 1)
+    samples = world.matching_samples()
+    fixes = _run(world, samples, {"bias": "state"}, seed=1)
+    b = fixes[-1].diagnostics["bias_mgal"]
+    print(f"datum offset 15 mGal: estimated {b:.2f} +- {fixes[-1].diagnostics['bias_sigma_mgal']:.2f} mGal")
+    assert abs(b - 15.0) < 3.0
