@@ -96,6 +96,18 @@ def run_experiment(preset: str, *, seeds: int | None, seed0: int | None, out: Pa
     first = exp.runs[0].scenario.experiment
     n = seeds if seeds is not None else first.seeds
     s0 = seed0 if seed0 is not None else first.seed0
+    if n < 1:
+        raise ValueError(f"--seeds: must be >= 1, got {n}")
+    if s0 < 0:
+        raise ValueError(f"--seed0: must be >= 0 (seeds are numpy SeedSequence entropy), got {s0}")
+    for run in exp.runs:
+        cfg = run.scenario
+        if cfg.sampling.match_interval_s != "auto":
+            n_samples = int(cfg.trajectory.duration_h * 3600.0 / cfg.sampling.match_interval_s) + 1
+            if n_samples <= cfg.experiment.score_from:
+                raise ValueError(
+                    f"trajectory.duration_h: {cfg.trajectory.duration_h:g} h gives {n_samples} matching samples, but scoring "
+                    f"starts at sample {cfg.experiment.score_from + 1} (experiment.score_from); make the run longer")
     seed_list = list(range(s0, s0 + n))
     tasks = [(run.scenario, s, run.cases) for run in exp.runs for s in seed_list]
     t0 = time.perf_counter()

@@ -213,14 +213,13 @@ def test_bad_config_values_name_the_field(case, tmp_path, capsys):
     assert code == 2 and field in line
 
 
-KNOWN_UNCLEAR = {  # defects found by this suite (services/cli.py / gravnav), reported, not fixed here
-    "zero seeds": (["--seeds", "0"], "seeds"),  # today: 'list index out of range'
-    "negative first seed": (["--seed0", "-3"], "seed"),  # today: numpy's 'expected non-negative integer'
-    "duration too short for a window": (["--set", "trajectory.duration_h=0.5"], "duration_h"),  # today: 'match_start ...'
+KNOWN_UNCLEAR = {  # defects this suite found, now fixed: the error line names the field
+    "zero seeds": (["--seeds", "0"], "seeds"),
+    "negative first seed": (["--seed0", "-3"], "seed"),
+    "duration too short for a window": (["--set", "trajectory.duration_h=0.5"], "duration_h"),
 }
 
 
-@pytest.mark.xfail(reason="known defect: the error line does not name the field (see KNOWN_UNCLEAR)", strict=False)
 @pytest.mark.parametrize("case", sorted(KNOWN_UNCLEAR))
 def test_known_unclear_config_errors(case, tmp_path, capsys):
     args, field = KNOWN_UNCLEAR[case]

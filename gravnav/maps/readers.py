@@ -654,12 +654,18 @@ def read_map(path_or_name: str | os.PathLike, **kw) -> GravityMap:
     """
     path = _resolve(path_or_name)
     stem = path.name.lower()
-    if stem.startswith("tasman"):
-        return read_tasman_grid(path, **kw)
-    if stem.startswith("earth-gravity"):
-        if kw.get("region") is None:
-            raise ValueError(f"{path}: the global EIGEN-6C4 grid needs region=(lon_min, lon_max, lat_min, lat_max)")
-        return read_eigen6c4_anomaly(path, **kw)
-    if _is_netcdf(path):
-        return read_netcdf_grid(path, **kw)
-    return read_ascii_grid(path, **kw)
+    if stem.startswith("earth-gravity") and kw.get("region") is None:
+        raise ValueError(f"{path}: the global EIGEN-6C4 grid needs region=(lon_min, lon_max, lat_min, lat_max)")
+    try:
+        if stem.startswith("tasman"):
+            return read_tasman_grid(path, **kw)
+        if stem.startswith("earth-gravity"):
+            return read_eigen6c4_anomaly(path, **kw)
+        if _is_netcdf(path):
+            return read_netcdf_grid(path, **kw)
+        return read_ascii_grid(path, **kw)
+    except (OSError, KeyError, IndexError) as exc:  # h5py / netCDF / parser failures that do not say which file
+        msg = str(exc).strip().strip("'\"") or type(exc).__name__
+        if str(path) in msg:
+            raise
+        raise ValueError(f"{path}: not a readable gravity grid ({msg})") from exc
