@@ -22,6 +22,11 @@ covariance and diagnostics, the compute time of the step, and in its diagnostics
 end-to-end latency. After ``end_of_stream`` and the last epoch the service
 publishes a ``done`` status with ``detail["fixes"]``.
 
+A matcher started mid-run (restarted after a crash) knows it by the first INS
+message it sees (``seq`` > 0): it re-initializes around the INS solution at the
+next epoch on the run's matching grid and numbers its fixes with the run's ``k``
+(:func:`join_offset`), so the evaluator scores the outage as missing fixes.
+
 Command line::
 
     python -m services.matcher --run RUN --matcher pc-mapf-gm --mode client --connect tcp/127.0.0.1:7447
@@ -123,12 +128,14 @@ def raw_epoch(ins: InsSolution, grav: GravitySample | None):
 
 
 def fix_message(stamper, label: str, fix, compute_ms: float, gravity_stamp_ns: int | None = None,
-                gravity_received_ns: int | None = None) -> Fix:
+                gravity_received_ns: int | None = None, k_offset: int = 0) -> Fix:
     """The bus :class:`~messages.types.Fix` of a library fix.
 
     ``gravity_stamp_ns`` / ``gravity_received_ns``: publication stamp of the newest
     gravity sample in the fix, and when this service received it [ns], kept in the
     diagnostics as ``bus.gravity_stamp_ns`` / ``bus.gravity_received_ns``.
+    ``k_offset``: added to the fix's sample index (a matcher that joined mid-run,
+    see :func:`join_offset`).
     """
     diag = scalar_diagnostics(fix.diagnostics)
     if gravity_stamp_ns is not None:
@@ -138,7 +145,7 @@ def fix_message(stamper, label: str, fix, compute_ms: float, gravity_stamp_ns: i
     return stamper.make(
         Fix,
         matcher=label,
-        k=int(fix.k),
+        k=int(fix.k) + int(k_offset),
         t_ns=int(round(fix.t * 1e9)),
         position=fix.position,
         covariance=fix.covariance,
@@ -146,6 +153,29 @@ def fix_message(stamper, label: str, fix, compute_ms: float, gravity_stamp_ns: i
         diagnostics=diag,
         compute_ms=max(0.0, float(compute_ms)),
     )
+
+
+def join_offset(ins: InsSolution, match_interval_s: float) -> int | None:
+    """Sample index of the run at which a matcher seeing ``ins`` first starts.
+
+    A matcher there from the start sees the run's first INS message (``seq`` 0):
+    it starts there, at ``k = 0``. A matcher that joined mid-run (restarted after
+    a crash) sees a later one: it re-initializes around the INS solution at the
+    next epoch on the run's matching grid, ``t = k * match_interval_s`` from the
+    run clock's origin (``t = 0``, the start of simulated worlds), so that its
+    fixes carry the run's ``k``.
+
+    Returns
+    -------
+    int or None
+        The run's ``k`` of the sample starting at this epoch, or None when this
+        epoch is off the grid (skip it and try the next one).
+    """
+    if ins.seq == 0:
+        return 0
+    phase = ins.t_ns / 1e9 / match_interval_s
+    k = round(phase)
+    return int(k) if abs(phase - k) * match_interval_s < 1e-6 else None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -214,6 +244,12 @@ def main(argv: list[str] | None = None) -> int:
             nonlocal epochs, n_fixes
             for ins, grav in pairs:
                 epochs += 1
+                if process.k_offset is None:
+                    process.k_offset = join_offset(ins, sampler.match_interval_s)
+                    if process.k_offset is None:
+                        continue
+                    if process.k_offset:
+                        log_event(log, "joined_mid_run", matcher=label, k=process.k_offset, ins_seq=ins.seq)
                 sample = sampler.push(raw_epoch(ins, grav))
                 if grav is not None:
                     process.grav_stamp = (grav.stamp_ns, received_ns.pop(grav.t_ns, None))
@@ -225,10 +261,11 @@ def main(argv: list[str] | None = None) -> int:
                 mark_coverage(fix, maps)
                 if n_fixes == 0 and not fix_pub.wait_for_subscribers(FIRST_FIX_WAIT_S):
                     log_event(log, "no_fix_subscriber", logging.WARNING, waited_s=FIRST_FIX_WAIT_S)
-                fix_pub.put(fix_message(rt.stamper, label, fix, ms, *process.grav_stamp))
+                fix_pub.put(fix_message(rt.stamper, label, fix, ms, *process.grav_stamp, k_offset=process.k_offset))
                 n_fixes += 1
 
         process.grav_stamp = (None, None)
+        process.k_offset = None  # the run's k of this matcher's first sample (see join_offset)
         received_ns: dict[int, int] = {}  # gravity t_ns -> when the callback got it [ns]
 
         def finish(state: str = "done") -> None:
