@@ -132,9 +132,11 @@ def print_table(results: dict) -> None:
               + (f", gradient along track {sc['gradient_rms_mgal_per_km']:.2f} mGal/km" if sc.get("gradient_rms_mgal_per_km") else ""))
         width = max(24, *(len(label) + 1 for label in sc["matchers"]))
         print(f"{'matcher':{width}s} {'RMSE m':>8s} {'final m':>8s} {'p95 m':>8s} {'success':>8s} {'ms/step':>8s} {'diverged':>8s}")
+        nan = float("nan")
         for label, row in sc["matchers"].items():
-            print(f"{label:{width}s} {row['rmse_m']:8.0f} {row['final_m']:8.0f} {row['p95_m']:8.0f} "
-                  f"{row['success_rate'] * 100:7.1f}% {row['step_ms_median']:8.2f} {row['diverged_runs']:8d}")
+            g = {k: (nan if row.get(k) is None else row[k]) for k in ("rmse_m", "final_m", "p95_m", "success_rate", "step_ms_median")}
+            print(f"{label:{width}s} {g['rmse_m']:8.0f} {g['final_m']:8.0f} {g['p95_m']:8.0f} "
+                  f"{g['success_rate'] * 100:7.1f}% {g['step_ms_median']:8.2f} {row['diverged_runs']:8d}")
 
 
 def cmd_experiment(args) -> int:

@@ -145,7 +145,22 @@ def _bias_mode(name: str, options: dict) -> str | None:
     return getattr(make_config(name, options), "bias", None)
 
 
-def bus_section(rt: ServiceRuntime, book: FixBook, labels: list[str], wall_s: float) -> dict:
+def outages(fixes: list[Fix], t_samples) -> list[dict]:
+    """Runs of matching samples without a fix: ``{k_first, k_last, t_first_s, t_last_s, samples}`` each."""
+    have = {f.k for f in fixes}
+    out: list[dict] = []
+    for k in range(len(t_samples)):
+        if k in have:
+            continue
+        if out and out[-1]["k_last"] == k - 1:
+            out[-1].update(k_last=k, t_last_s=float(t_samples[k]), samples=out[-1]["samples"] + 1)
+        else:
+            out.append({"k_first": k, "k_last": k, "t_first_s": float(t_samples[k]), "t_last_s": float(t_samples[k]),
+                        "samples": 1})
+    return out
+
+
+def bus_section(rt: ServiceRuntime, book: FixBook, labels: list[str], wall_s: float, t_samples=()) -> dict:
     """Message counts, gaps and latency of the run as this evaluator saw them."""
     streams = []
     for (kind, publisher), st in sorted(rt.tracker.streams().items()):
@@ -162,6 +177,7 @@ def bus_section(rt: ServiceRuntime, book: FixBook, labels: list[str], wall_s: fl
                               "matcher_status": status.state if status else "missing",
                               "sensor_gaps_seen_by_matcher": int(status.gaps) if status else None,
                               "dropped_malformed_by_matcher": int(status.dropped_malformed) if status else None,
+                              "outages": outages(fixes, t_samples),
                               **latency_ms(fixes)}
     eos = book.eos.detail if book.eos is not None else {}
     return {"wall_s": round(wall_s, 3), "end_of_stream": dict(eos), "streams": streams, "matchers": per_matcher,
@@ -203,7 +219,10 @@ def write_run(out: Path, info: RunInfo, world, samples, book: FixBook, labels: l
         for seed_row in row.get("per_seed", []):
             seed_row["fixes"] = row["fixes"]
     write_results(out, results, [task])
-    write_run_report(out, results)  # figures (with matplotlib), report.md, report.html
+    try:
+        write_run_report(out, results)  # figures (with matplotlib), report.md, report.html
+    except Exception as exc:  # a report that cannot be drawn never costs the run its results.json
+        log_event(logging.getLogger("gravnav.services.evaluator"), "report_failed", logging.ERROR, error=repr(exc)[:300])
     return results
 
 
@@ -295,7 +314,7 @@ def main(argv: list[str] | None = None) -> int:
         if rt.stop_requested.is_set() and not complete():
             log_event(log, "stopped_before_complete", logging.WARNING)
             return 0
-        bus = bus_section(rt, book, labels, time.monotonic() - t_start)
+        bus = bus_section(rt, book, labels, time.monotonic() - t_start, [s.t for s in samples])
         results = write_run(out, info, world, samples, book, labels, bus)
         status_pub.put(rt.status_message("done", {"results": str(out / "results.json"),
                                                   "matchers": len(results["matchers"])}))

@@ -323,6 +323,9 @@ def test_a_killed_matcher_rejoins_and_the_outage_is_scored_as_missing(faulty_ben
     np.testing.assert_array_equal(tracks["pf"][:lo], offline["tracks"]["pf"][:lo])  # before: the offline fixes
     assert hi + 1 < len(tracks["pf"]) and np.isfinite(tracks["pf"][hi + 1:]).all()  # after: publishing to the end
     assert row["fixes"] == len(tracks["pf"]) - missing.size
+    # and the evaluator reports that window itself
+    reported = results["bus"]["matchers"]["pf"]["outages"]
+    assert [(o["k_first"], o["k_last"]) for o in reported] == [(lo, hi)], reported
 
 
 def test_join_offset_puts_a_late_matcher_on_the_runs_sample_grid():

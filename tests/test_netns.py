@@ -91,3 +91,47 @@ def test_matchers_in_another_namespace_equal_the_single_host_run(two_hosts, tmp_
     for m in LOCAL + REMOTE:
         np.testing.assert_array_equal(tracks[m], offline["tracks"][m], err_msg=m)
         np.testing.assert_array_equal(tracks[m + ".cov"], offline["tracks"][m + ".cov"], err_msg=m)
+
+
+def _bench_with_link_cut(ns_a: str, ns_b: str, out, *, cut_after_s: float, cut_for_s: float) -> dict:
+    """A paced bench with ``ins`` in namespace A and ``pf`` in B; B's veth goes down for ``cut_for_s`` [s]."""
+    veth_b = "gvb" + ns_b[3:]
+    script = textwrap.dedent(f"""
+        import json, subprocess, threading, time
+        from pathlib import Path
+        from services.launcher import Bench, simulated_plan
+        plan = simulated_plan({PRESET!r}, out=Path({str(out)!r}), seed={SEED}, matchers=["ins", "pf"],
+                              overrides=["trajectory.duration_h=1.5"], realtime=400.0, timeout_s=300)
+        plan.router_listen = "tcp/{ADDR_A}:7447"
+        plan.wrap = {{"matcher-pf": ["ip", "netns", "exec", {ns_b!r}]}}
+        cut = {{}}
+        def cut_link():
+            time.sleep({cut_after_s})
+            subprocess.run(["ip", "-n", {ns_b!r}, "link", "set", "dev", {veth_b!r}, "down"], check=True)
+            cut["down"] = time.time()
+            time.sleep({cut_for_s})
+            subprocess.run(["ip", "-n", {ns_b!r}, "link", "set", "dev", {veth_b!r}, "up"], check=True)
+            cut["up"] = time.time()
+        plan.on_started = lambda bench: threading.Thread(target=cut_link, daemon=True).start()
+        results = Bench(plan).run()
+        print(json.dumps({{"exit_codes": results["bench"]["exit_codes"], "cut": cut, "bus": results["bus"],
+                          "wall_s": results["bench"]["wall_s"]}}))
+    """)
+    proc = subprocess.run(["ip", "netns", "exec", ns_a, sys.executable, "-c", script], cwd=ROOT, capture_output=True,
+                          text=True, timeout=280)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def test_a_link_cut_shorter_than_the_lease_loses_nothing(two_hosts, tmp_path):
+    ns_a, ns_b = two_hosts
+    run = _bench_with_link_cut(ns_a, ns_b, tmp_path / "short", cut_after_s=2.0, cut_for_s=2.0)
+    assert "up" in run["cut"], "the link was not cut during the run"
+    m = run["bus"]["matchers"]
+    print(f"2-s cut: pf fixes {m['pf']['fixes_received']}, gaps {m['pf']['message_gaps']}, "
+          f"sensor gaps seen by pf {m['pf']['sensor_gaps_seen_by_matcher']}, wall {run['wall_s']:.1f} s")
+    assert m["pf"]["fixes_received"] == 91 and m["pf"]["message_gaps"] == 0 and m["pf"]["sensor_gaps_seen_by_matcher"] == 0
+    tracks = np.load(tmp_path / "short" / "tracks" / f"{PRESET}-seed{SEED}.npz")
+    exp = load_experiment(PRESET, matchers=["ins", "pf"], overrides={"trajectory": {"duration_h": 1.5}})
+    offline = run_task(exp.runs[0].scenario, SEED, exp.runs[0].cases)
+    np.testing.assert_array_equal(tracks["pf"], offline["tracks"]["pf"])

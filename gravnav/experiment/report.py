@@ -66,7 +66,7 @@ def paper_source(reference: str) -> str:
 
 def ordering_note(matchers: dict, paper: dict) -> str:
     """An honest sentence on whether the paper's ordering of RMSEs is reproduced."""
-    present = [m for m in PAPER_ORDER if m in matchers and m in paper]
+    present = [m for m in PAPER_ORDER if m in matchers and m in paper and matchers[m].get("rmse_m") is not None]
     if len(present) < 2:
         return ""
     ours = sorted(present, key=lambda m: matchers[m]["rmse_m"])
@@ -149,8 +149,9 @@ def results_table(sc: dict, paper: dict, n_seeds: int) -> Table:
         ci = f"[{_fmt(s['ci95_low'])}, {_fmt(s['ci95_high'])}]" if s.get("ci95_low") is not None else "–"
         cells = [label, _fmt(row["rmse_m"])] + ([_fmt(s.get("std")), ci] if spread else []) + [
             _fmt(row["final_m"]), _fmt(row["p95_m"]),
-            f"{row['success_rate'] * 100:.1f}%", _fmt(row["rmse_m"] / ins if ins else None, ".2f"),
-            _fmt(row["rmse_m"] / bound if bound else None, ".2f"),
+            _fmt(None if row.get("success_rate") is None else row["success_rate"] * 100, ".1f") + "%",
+            _fmt(row["rmse_m"] / ins if ins and row.get("rmse_m") is not None else None, ".2f"),
+            _fmt(row["rmse_m"] / bound if bound and row.get("rmse_m") is not None else None, ".2f"),
             f"{_fmt(row.get('step_ms_median'), '.2f')}, {_fmt(row.get('step_ms_p95'), '.2f')}",
         ]
         if has_nees:
@@ -204,7 +205,7 @@ def scenario_notes(name: str, sc: dict, reference: str, paper: dict) -> list[Blo
                if sc.get("pcrlb_rw_rmse_m") else "")
             + "."
         ))
-        better = [label for label, r in sc["matchers"].items() if r["rmse_m"] < 0.9 * bound]
+        better = [label for label, r in sc["matchers"].items() if r.get("rmse_m") is not None and r["rmse_m"] < 0.9 * bound]
         if better:
             out.append(Paragraph(
                 f"**Warning:** {', '.join(better)} beat the full-state bound by more than 10%: that signals an inverse "
@@ -219,7 +220,8 @@ def scenario_notes(name: str, sc: dict, reference: str, paper: dict) -> list[Blo
     pm = paper.get("pc-mapf-gm")
     ratios = []
     for other in ("tercom", "iccp", "ins"):
-        if pm and other in paper and "pc-mapf-gm" in sc["matchers"] and other in sc["matchers"]:
+        if (pm and other in paper and "pc-mapf-gm" in sc["matchers"] and other in sc["matchers"]
+                and sc["matchers"]["pc-mapf-gm"].get("rmse_m") and sc["matchers"][other].get("rmse_m")):
             ratios.append(
                 f"PC-MAPF-GM / {other.upper()}: paper {pm / paper[other]:.2f}, here "
                 f"{sc['matchers']['pc-mapf-gm']['rmse_m'] / sc['matchers'][other]['rmse_m']:.2f}"
