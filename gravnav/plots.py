@@ -331,7 +331,9 @@ def plot_suitability(out_dir: Path, results: dict, scenario: str, *, tracks=None
     if not tracks:
         return None
     seed, d = _first(tracks)
-    radii = {label: d[label + ".search_radius_m"] for label in sc["matchers"] if label + ".search_radius_m" in d}
+    radii = {label: np.asarray(d[label + ".search_radius_m"], dtype=float) for label in sc["matchers"]
+             if label + ".search_radius_m" in d and np.ndim(d[label + ".search_radius_m"]) == 1
+             and np.isfinite(np.asarray(d[label + ".search_radius_m"], dtype=float)).any()}
     drawn = next((label for label in RADIUS_PREFERENCE if label in radii), next(iter(radii), None))
     plt = _plt()
     fig, (ax, ax_r) = plt.subplots(1, 2, figsize=(14, 6), width_ratios=(1.35, 1), constrained_layout=True)
@@ -373,6 +375,9 @@ def plot_suitability(out_dir: Path, results: dict, scenario: str, *, tracks=None
     ax_r.plot(np.arange(len(ins_err)), ins_err, "--", color="black", lw=1.4, label="true INS error |p_INS - p_true|")
     styles = ("--", "-.", ":", (0, (5, 1, 1, 1)))
     for i, (label, r) in enumerate(radii.items()):  # equal radii (e.g. pf and tercom) stay distinguishable
+        r = np.atleast_1d(np.asarray(r, dtype=float))
+        if r.ndim != 1 or r.size < 2:
+            continue  # a matcher without a per-sample search radius (e.g. mpf)
         ax_r.plot(np.arange(len(r)), r, "-" if label == drawn else styles[i % len(styles)], color=colours[label],
                   lw=2.2 if label == drawn else 1.3, label=f"{label} search radius" + (" (drawn)" if label == drawn else ""))
     ax_r.set_xlabel("matching sample")
@@ -515,7 +520,8 @@ def plot_run(out_dir: Path, results: dict) -> list[Path]:
             try:
                 path = make()
             except Exception as exc:  # a picture must never cost a run its results
-                _log.warning("figure %s of %s failed: %s", kind, name, exc, exc_info=True)
+                _log.warning("figure %s of %s failed: %s", kind, name, exc)
+                _log.debug("figure %s of %s failed", kind, name, exc_info=True)
                 _plt().close("all")
                 continue
             if path is not None:
