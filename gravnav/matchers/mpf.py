@@ -42,15 +42,18 @@ linear/nonlinear state-space models*, Algorithm 1). Per matching sample k:
 4. *Estimate*: ``p = p_INS - sum_i w_i dp_i`` and the weighted covariance of ``dp``.
 
 Physics gate (ALGORITHM.md §5 step 3): a particle whose position moved more than
-``jump_factor v_max dt`` from its previous one is pulled back (``physics``, default on).
+``jump_factor v_max dt`` from its previous one is pulled back (``physics``, default on),
+with ``v_max`` the larger of ``max_speed_kn`` and the INS speed over the interval (a
+ship's 14 kn must not be gated by an AUV's 6).
 Suitability (``suitability`` on, default off): ``log w_i += eta log(eps + A(p_i))``.
 Coverage: where the map has no value at the INS position or under most particles the
 filter coasts (steps 1 and 4 only) and says ``on_map = False``.
 
 Divergence monitor: the normalized innovation squared of the weighted innovation,
 ``NIS_k = nu_bar^2 / (S + Var_w(nu))``, averaged over the last ``nis_window`` samples;
-above ``nis_threshold`` the filter is re-initialized around the INS (``P_INS``) and
-reports ``reinitialized = True``.
+above ``nis_threshold`` (or when the estimated INS error leaves ``ins_gate_sigma``
+standard deviations of ``P_INS``, where the truth cannot be) the filter is
+re-initialized around the INS (``P_INS``) and reports ``reinitialized = True``.
 
 Innovation-based tuning (bounded): the measurement variance is scaled by
 ``r_scale``, a running mean of ``NIS`` clipped to ``[1, r_scale_max]``, so a map or a
@@ -101,6 +104,8 @@ class MpfConfig(MatcherConfig):
         Divergence monitor: mean NIS over the window above the threshold re-initializes.
     r_scale_max : float
         Bound of the innovation-based scaling of the measurement variance [-].
+    ins_gate_sigma : float
+        Re-initialize when the estimated INS error leaves this many sigma of ``P_INS`` [-].
     """
 
     n_particles: int = 1000
@@ -121,6 +126,7 @@ class MpfConfig(MatcherConfig):
     nis_window: int = 20
     nis_threshold: float = 9.0
     r_scale_max: float = 25.0
+    ins_gate_sigma: float = 5.0
 
     def __post_init__(self):
         def need(ok, field, what):
@@ -220,8 +226,10 @@ class MarginalizedParticleFilter(Matcher):
         n_clip = 0
         if cfg.physics:
             # the true position moves by delta_s - (dp_new - dp); pull back jumps beyond the gate
-            r_max = cfg.jump_factor * cfg.max_speed_kn * KNOT * float(sample.dt)
+            # v_max: the configured limit, or the INS's own speed over the interval if faster (a ship at 14 kn)
             ds = np.asarray(sample.delta_s, dtype=float)
+            v_max = max(cfg.max_speed_kn * KNOT, float(np.hypot(*ds)) / max(float(sample.dt), 1e-9))
+            r_max = cfg.jump_factor * v_max * float(sample.dt)
             move = ds[None, :] - (new_dp - self._dp)
             dist = np.hypot(move[:, 0], move[:, 1])
             over = dist > r_max
@@ -269,7 +277,8 @@ class MarginalizedParticleFilter(Matcher):
                 nu_f = np.where(finite, nu, 0.0)
                 nu_bar = float(w_prior @ nu_f)
                 var_nu = float(w_prior @ (nu_f - nu_bar) ** 2)
-                nis = nu_bar * nu_bar / (S + var_nu)
+                S_model = S - sigma_v2 * (self._r_scale - 1.0)  # the monitor uses the unscaled model
+                nis = nu_bar * nu_bar / (S_model + var_nu)
                 self._nis.append(nis)
                 self._nis = self._nis[-cfg.nis_window :]
                 self._r_scale = float(np.clip(np.mean(self._nis), 1.0, cfg.r_scale_max))
@@ -296,7 +305,13 @@ class MarginalizedParticleFilter(Matcher):
         d = self._dp - mean_dp
         cov = _sym((d * w[:, None]).T @ d)
         nis_mean = float(np.mean(self._nis)) if self._nis else float("nan")
-        if len(self._nis) >= cfg.nis_window and nis_mean > cfg.nis_threshold:
+        # the INS bounds the truth: an estimate far outside P_INS has left the plausible region
+        P_ins = np.asarray(sample.P_ins, dtype=float)
+        try:
+            outside = float(mean_dp @ np.linalg.solve(P_ins, mean_dp)) > cfg.ins_gate_sigma**2
+        except np.linalg.LinAlgError:
+            outside = False
+        if outside or (len(self._nis) >= cfg.nis_window and nis_mean > cfg.nis_threshold):
             self._initialize(sample, sample.P_ins_full)  # diverged: re-initialize around the INS
             self._reinits += 1
             mean_dp, cov = np.zeros(2), np.asarray(sample.P_ins, dtype=float).copy()
