@@ -21,7 +21,7 @@ from services.launcher import Bench, BenchError, compare_with_recording, replay_
 
 PRESET = "strong"
 SETS = ["trajectory.duration_h=1.5"]
-MATCHERS = ["ins", "tercom", "iccp", "sitan", "pf", "pc-mapf-gm"]
+MATCHERS = ["ins", "tercom", "iccp", "sitan", "pf", "pc-mapf-gm", "mpf"]
 SEED = 3
 #: A matcher that imports neither gravnav nor messages (zenoh + msgpack + the JSON Schemas only).
 FOREIGN = ("{python} " + str(Path(__file__).resolve().parents[1] / "examples" / "foreign_matcher" / "foreign_matcher.py")
