@@ -93,7 +93,8 @@ def test_matchers_in_another_namespace_equal_the_single_host_run(two_hosts, tmp_
         np.testing.assert_array_equal(tracks[m + ".cov"], offline["tracks"][m + ".cov"], err_msg=m)
 
 
-def _bench_with_link_cut(ns_a: str, ns_b: str, out, *, cut_after_s: float, cut_for_s: float) -> dict:
+def _bench_with_link_cut(ns_a: str, ns_b: str, out, *, cut_after_s: float, cut_for_s: float,
+                         realtime: float = 400.0) -> dict:
     """A paced bench with ``ins`` in namespace A and ``pf`` in B; B's veth goes down for ``cut_for_s`` [s]."""
     veth_b = "gvb" + ns_b[3:]
     script = textwrap.dedent(f"""
@@ -101,7 +102,7 @@ def _bench_with_link_cut(ns_a: str, ns_b: str, out, *, cut_after_s: float, cut_f
         from pathlib import Path
         from services.launcher import Bench, simulated_plan
         plan = simulated_plan({PRESET!r}, out=Path({str(out)!r}), seed={SEED}, matchers=["ins", "pf"],
-                              overrides=["trajectory.duration_h=1.5"], realtime=400.0, timeout_s=300)
+                              overrides=["trajectory.duration_h=1.5"], realtime={realtime}, timeout_s=300)
         plan.router_listen = "tcp/{ADDR_A}:7447"
         plan.wrap = {{"matcher-pf": ["ip", "netns", "exec", {ns_b!r}]}}
         cut = {{}}
@@ -135,3 +136,24 @@ def test_a_link_cut_shorter_than_the_lease_loses_nothing(two_hosts, tmp_path):
     exp = load_experiment(PRESET, matchers=["ins", "pf"], overrides={"trajectory": {"duration_h": 1.5}})
     offline = run_task(exp.runs[0].scenario, SEED, exp.runs[0].cases)
     np.testing.assert_array_equal(tracks["pf"], offline["tracks"]["pf"])
+
+
+def test_a_link_cut_longer_than_the_lease_reconnects_and_the_loss_is_counted(two_hosts, tmp_path):
+    """14 s without the link (zenoh's lease is 10 s): the far matcher's session is dropped and reconnects by itself
+    (its final status reaches the evaluator), and what it lost is counted by sequence gaps and missing fixes.
+
+    Known limit (issue 7, open): after the reconnect the matcher gets the control messages but not the rest of the
+    sensor stream, so it publishes no fixes after the cut; the loss is counted, not hidden."""
+    ns_a, ns_b = two_hosts
+    run = _bench_with_link_cut(ns_a, ns_b, tmp_path / "long", cut_after_s=3.0, cut_for_s=14.0, realtime=120.0)
+    assert "up" in run["cut"]
+    m = run["bus"]["matchers"]
+    outages = m["pf"]["outages"]
+    print(f"14-s cut: pf fixes {m['pf']['fixes_received']} of 91, sensor messages lost (gaps counted by pf) "
+          f"{m['pf']['sensor_gaps_seen_by_matcher']}, outages {[(o['k_first'], o['k_last']) for o in outages]}, "
+          f"ins fixes {m['ins']['fixes_received']}, wall {run['wall_s']:.1f} s")
+    assert all(code == 0 for code in run["exit_codes"].values()), run["exit_codes"]
+    assert m["ins"]["fixes_received"] == 91 and m["ins"]["message_gaps"] == 0  # the host that kept its link
+    assert m["pf"]["matcher_status"] == "done"  # it came back and finished the run
+    assert m["pf"]["sensor_gaps_seen_by_matcher"] > 0 and outages  # what was lost is counted
+
