@@ -21,6 +21,8 @@ import sys
 import time
 from pathlib import Path
 
+from services.scenario_args import overrides_from as _overrides
+
 SERVICES = ("router", "map", "simulator", "replayer", "matcher", "recorder", "evaluator", "foxglove_bridge")
 
 EXAMPLES = {
@@ -34,16 +36,6 @@ EXAMPLES = {
     "benchmark": "gravnav benchmark matchers --json runs/bench-matchers.json",
     "matchers": "gravnav matchers",
 }
-
-
-def _overrides(items):
-    from gravnav.configio import merge
-    from gravnav.scenario.config import parse_override
-
-    out: dict = {}
-    for item in items or []:
-        out = merge(out, parse_override(item))
-    return out
 
 
 def _progress(total: int, desc: str):
@@ -147,10 +139,9 @@ def cmd_experiment(args) -> int:
     preset = args.preset
     if args.track:  # a real cruise: the `cruise` scenario with this track and grid
         preset = preset or "cruise"
-        base = {"trajectory": {"track": args.track, "track_slice": None}}
-        if args.map:
-            base["map"] = {"source": args.map, "region": None}
-        overrides = merge(base, overrides)
+        from services.scenario_args import cruise_overrides
+
+        overrides = merge(cruise_overrides(args.track, args.map), overrides)
     elif args.map:
         raise SystemExit("gravnav experiment: --map needs --track (a simulated scenario sets its map with --set map.source=...)")
     preset = preset or "paper-sim"

@@ -411,6 +411,17 @@ class LiveTable:
 DEFAULT_BENCH_MATCHERS = ("ins", "tercom", "iccp", "sitan", "pf", "pc-mapf-gm")
 
 
+def _checked_run(labels: list[str], run_id: str | None, overrides: list[str] | None) -> tuple[str, list[str]]:
+    """Refuse unknown matcher labels; the run id (new if None) and the ``--set`` arguments of the source."""
+    from gravnav.experiment.results import new_run_id
+    from gravnav.matchers.registry import available
+
+    unknown = [m for m in labels if m not in available()]
+    if unknown:
+        raise BenchError(f"--matchers: unknown matcher(s) {', '.join(unknown)}; available: {', '.join(available())}")
+    return keys.check_chunk(run_id or new_run_id(), "run id"), [a for item in overrides or [] for a in ("--set", item)]
+
+
 def simulated_plan(preset: str, *, out: Path, seed: int = 0, matchers: list[str] | None = None,
                    overrides: list[str] | None = None, realtime: float = 0.0, external: dict[str, str] | None = None,
                    router: str | None = None, run_id: str | None = None, timeout_s: float = 900.0,
@@ -420,8 +431,6 @@ def simulated_plan(preset: str, *, out: Path, seed: int = 0, matchers: list[str]
     The scenario is resolved here first, so a bad preset or override fails before
     any process starts, with the field named.
     """
-    from gravnav.experiment.results import new_run_id
-    from gravnav.matchers.registry import available
     from gravnav.scenario.config import load_scenario
     from services.scenario_args import overrides_from
 
@@ -429,11 +438,7 @@ def simulated_plan(preset: str, *, out: Path, seed: int = 0, matchers: list[str]
 
     scenario = resolve_cruise(load_scenario(preset, overrides_from(overrides)))
     labels = list(matchers) if matchers is not None else list(DEFAULT_BENCH_MATCHERS)
-    unknown = [m for m in labels if m not in available()]
-    if unknown:
-        raise BenchError(f"--matchers: unknown matcher(s) {', '.join(unknown)}; available: {', '.join(available())}")
-    run_id = keys.check_chunk(run_id or new_run_id(), "run id")
-    sets = [a for item in overrides or [] for a in ("--set", item)]
+    run_id, sets = _checked_run(labels, run_id, overrides)
     source = ["services.simulator", "--preset", preset, *sets, "--seed", str(seed), "--matchers",
               ",".join(labels + list(external or {}) + list(remote or [])), "--realtime", str(realtime)]
     return BenchPlan(run_id=run_id, out=Path(out), source=source, map_args=["--from-run", run_id], labels=labels,
@@ -454,18 +459,12 @@ def cruise_plan(track: str, *, out: Path, grid: str | None = None, preset: str =
                 external: dict[str, str] | None = None, router: str | None = None, run_id: str | None = None,
                 timeout_s: float = 900.0, log_level: str = "INFO", remote: list[str] | None = None) -> BenchPlan:
     """The plan of a bench on a real cruise: the replayer is the source (track truth, measured gravity)."""
-    from gravnav.experiment.results import new_run_id
-    from gravnav.matchers.registry import available
     from gravnav.scenario.world import resolve_cruise
     from services.replayer import cruise_config
 
     scenario = resolve_cruise(cruise_config(preset, track, grid, list(overrides or [])))
     labels = list(matchers) if matchers is not None else list(scenario.experiment.matchers)
-    unknown = [m for m in labels if m not in available()]
-    if unknown:
-        raise BenchError(f"--matchers: unknown matcher(s) {', '.join(unknown)}; available: {', '.join(available())}")
-    run_id = keys.check_chunk(run_id or new_run_id(), "run id")
-    sets = [a for item in overrides or [] for a in ("--set", item)]
+    run_id, sets = _checked_run(labels, run_id, overrides)
     source = ["services.replayer", "--track", str(track), *(["--map", str(grid)] if grid else []), "--preset", preset,
               *sets, "--seed", str(seed), "--matchers", ",".join(labels + list(external or {}) + list(remote or [])),
               "--realtime", str(realtime)]

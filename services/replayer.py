@@ -115,12 +115,9 @@ def cruise_config(preset: str, track: str, grid: str | None, sets: list[str]):
     """The scenario of a real cruise: ``preset`` with the track (and grid) given, then ``--set`` overrides."""
     from gravnav.configio import merge
     from gravnav.scenario.config import load_scenario
-    from services.scenario_args import overrides_from
+    from services.scenario_args import cruise_overrides, overrides_from
 
-    base = {"trajectory": {"track": track, "track_slice": None}}
-    if grid:
-        base["map"] = {"source": grid, "region": None}
-    return load_scenario(preset, merge(base, overrides_from(sets)))
+    return load_scenario(preset, merge(cruise_overrides(track, grid), overrides_from(sets)))
 
 
 def _replay_cruise(args, zconfig, log) -> int:

@@ -29,3 +29,11 @@ def scenario_from_args(args: argparse.Namespace):
     from gravnav.scenario.config import load_scenario
 
     return load_scenario(args.preset, overrides_from(args.set))
+
+
+def cruise_overrides(track: str, grid: str | None = None) -> dict:
+    """Overrides that point a cruise scenario at ``track`` (all of it) and, if given, the reference ``grid``."""
+    base: dict = {"trajectory": {"track": track, "track_slice": None}}
+    if grid:
+        base["map"] = {"source": grid, "region": None}
+    return base
