@@ -44,8 +44,6 @@ from messages.sequence import SequenceTracker, Stamper
 from messages.types import Message, ServiceStatus
 
 MODES = ("peer", "client", "router")
-#: How long a BLOCK publisher may wait on a full queue before zenoh closes the link [us] (zenoh's default: 5 s).
-BLOCK_WAIT_BEFORE_CLOSE_US = 120_000_000
 #: Listen endpoint used when none is given, by mode (loopback only).
 DEFAULT_LISTEN = {"peer": "tcp/127.0.0.1:0", "router": "tcp/127.0.0.1:7447"}
 
@@ -153,11 +151,6 @@ def zenoh_config(
     elif config_file is None and mode in DEFAULT_LISTEN:
         conf.insert_json5("listen/endpoints", json.dumps([DEFAULT_LISTEN[mode]]))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
-    # BLOCK congestion control closes a link whose queue stays full for wait_before_close (zenoh default 5 s):
-    # on an overloaded host a slow subscriber then loses messages. The bench wants back-pressure, not loss.
-    if config_file is None:
-        conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
-                          json.dumps(BLOCK_WAIT_BEFORE_CLOSE_US))
     return conf
 
 
