@@ -107,6 +107,17 @@ class MatchingSampler:
       :class:`~gravnav.world.ins.InsCovariancePropagator` on the *belief* model,
       advanced epoch by epoch with the heading of the earlier epoch's ``v_ins``
       (held when the INS speed is below 1e-6 m/s) and marked at each sample.
+    * Samples stay on the grid ``t_0 + k * match_interval_s`` of the first epoch.
+      A *gap* in the stream (a step longer than 1.5 epoch periods, the period being
+      ``epoch_period_s`` or else the first step seen: epochs lost on the bus) is
+      bridged, not restarted: the belief propagator is carried across it (its
+      discretization is exact for the held heading), every sample whose grid time
+      fell inside the gap is skipped, and the next sample is the first grid point at
+      or after the epoch that ended the gap, with its run index ``k`` (``k`` jumps),
+      ``dt`` and ``delta_s`` spanning the gap and ``z`` the mean of the readings
+      that arrived since the last sample. A stream without gaps gives exactly the
+      samples it gave before (the grid condition is implied by the interval one).
+      :attr:`gaps` and :attr:`epochs_missing` count what was bridged.
 
     Parameters
     ----------
@@ -117,9 +128,24 @@ class MatchingSampler:
     P0_full : ndarray, shape (12, 12), optional
         Initial covariance of the belief propagator; default
         ``belief.initial_covariance()``.
+    epoch_period_s : float, optional
+        Nominal step of the raw epochs [s] (``1 / sample_rate_hz``); default: the
+        first step seen. Steps longer than 1.5 periods are gaps.
+
+    Attributes
+    ----------
+    gaps : int
+        Gaps bridged so far.
+    epochs_missing : int
+        Epochs missing in those gaps (nominal period) [epochs].
+    samples_skipped : int
+        Grid samples that fell inside gaps and were never emitted.
     """
 
-    def __init__(self, belief, *, match_interval_s: float = 60.0, P0_full=None):
+    #: A step longer than this many epoch periods is a gap.
+    GAP_FACTOR = 1.5
+
+    def __init__(self, belief, *, match_interval_s: float = 60.0, P0_full=None, epoch_period_s: float | None = None):
         from gravnav.world.ins import InsCovariancePropagator
 
         if not (np.isfinite(match_interval_s) and match_interval_s > 0):
@@ -134,6 +160,13 @@ class MatchingSampler:
         self._heading = 0.0
         self._z_sum = 0.0
         self._z_count = 0
+        if epoch_period_s is not None and not (np.isfinite(epoch_period_s) and epoch_period_s > 0):
+            raise ValueError(f"epoch_period_s must be finite and > 0, got {epoch_period_s!r}")
+        self._period = None if epoch_period_s is None else float(epoch_period_s)
+        self._t0 = np.nan
+        self.gaps = 0
+        self.epochs_missing = 0
+        self.samples_skipped = 0
 
     @property
     def propagator(self):
@@ -156,6 +189,8 @@ class MatchingSampler:
             Q_ins=Q_ins,
             P_ins_full=self._propagator.P_full,
         )
+        if self._k == 0:
+            self._t0 = float(epoch.t)
         self._k += 1
         self._last_t = float(epoch.t)
         self._last_p = np.array(epoch.p_ins, dtype=float)
@@ -181,6 +216,10 @@ class MatchingSampler:
         step = float(epoch.t) - float(self._prev.t)
         if not step > 0:
             raise ValueError(f"epochs must be strictly increasing in time: t={epoch.t} after t={self._prev.t}")
+        if self._period is None:
+            self._period = step
+        elif step > self.GAP_FACTOR * self._period:
+            self._bridge_gap(float(epoch.t), step)
         self._propagator.advance(self._heading, step)
         if np.hypot(v[0], v[1]) > 1e-6:
             self._heading = float(np.arctan2(v[0], v[1]))
@@ -191,6 +230,8 @@ class MatchingSampler:
         dt = float(epoch.t) - self._last_t
         if dt < self.match_interval_s - 1e-9:
             return None
+        if float(epoch.t) - self._t0 < self._k * self.match_interval_s - 1e-9:
+            return None  # after a gap: wait for the next grid point
         delta_s = np.asarray(epoch.p_ins, dtype=float) - self._last_p
         z = self._z_sum / self._z_count if self._z_count else np.nan
         return self._emit(
@@ -201,6 +242,16 @@ class MatchingSampler:
             speed=np.hypot(delta_s[0], delta_s[1]) / dt,
             dt=dt,
         )
+
+
+    def _bridge_gap(self, t: float, step: float) -> None:
+        """Account for a gap ending at ``t`` [s] of ``step`` [s]; move ``k`` to the first grid point at or after ``t``."""
+        self.gaps += 1
+        self.epochs_missing += max(int(round(step / self._period)) - 1, 0)
+        k_next = int(np.ceil((t - self._t0) / self.match_interval_s - 1e-9))
+        if k_next > self._k:
+            self.samples_skipped += k_next - self._k
+            self._k = k_next
 
 
 def matching_samples(epochs, belief, *, match_interval_s: float = 60.0, P0_full=None) -> list[MatchingSample]:

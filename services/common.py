@@ -82,6 +82,8 @@ def setup_logging(level: int | str = logging.INFO) -> None:
         handler._gravnav = True  # type: ignore[attr-defined]
         root.addHandler(handler)
         root.propagate = False
+        # zenoh's own (Rust) log goes to stderr too, at the level RUST_LOG asks for (errors only by default)
+        zenoh.init_log_from_env_or("error")
 
 
 # ------------------------------------------------------------------ arguments and config

@@ -178,6 +178,10 @@ def bus_section(rt: ServiceRuntime, book: FixBook, labels: list[str], wall_s: fl
                               "sensor_gaps_seen_by_matcher": int(status.gaps) if status else None,
                               "dropped_malformed_by_matcher": int(status.dropped_malformed) if status else None,
                               "outages": outages(fixes, t_samples),
+                              # what the matcher itself saw: epochs lost, samples bridged, stale input by its own timeout
+                              **{key: status.detail[key] for key in ("epochs_missing", "samples_skipped",
+                                                                      "input_stale_events", "input_stale_s")
+                                 if status is not None and key in status.detail},
                               **latency_ms(fixes)}
     eos = book.eos.detail if book.eos is not None else {}
     return {"wall_s": round(wall_s, 3), "end_of_stream": dict(eos), "streams": streams, "matchers": per_matcher,

@@ -22,6 +22,15 @@ covariance and diagnostics, the compute time of the step, and in its diagnostics
 end-to-end latency. After ``end_of_stream`` and the last epoch the service
 publishes a ``done`` status with ``detail["fixes"]``.
 
+Epochs lost on the bus (a link cut, a router restart) are bridged by the
+sampler (``gravnav.sampling.MatchingSampler``): the filter keeps its state, is
+carried across the gap by the INS, and its next fix is on the run's grid with the
+run's ``k``; the skipped samples are scored as missing. The service watches its
+input with its own timeout (``--stale-after``): sensor silence longer than that
+during a run is logged (``event=input_stale``) and announced as a ``running``
+status with ``detail["event"] = "input_stale"``, and the resumption (with the
+silence's length and the epochs lost) likewise as ``input_resumed``.
+
 A matcher started mid-run (restarted after a crash) knows it by the first INS
 message it sees (``seq`` > 0): it re-initializes around the INS solution at the
 next epoch on the run's matching grid and numbers its fixes with the run's ``k``
@@ -53,6 +62,47 @@ QUEUE_SIZE = 256
 FIRST_FIX_WAIT_S = 10.0
 #: After end_of_stream, give up waiting for missing epochs after this idle time [s].
 EOS_IDLE_TIMEOUT_S = 5.0
+#: Sensor silence during a run longer than this is reported as stale input [s] (``--stale-after``).
+STALE_AFTER_S = 5.0
+
+
+class InputWatch:
+    """Staleness of the sensor input, by this service's own clock.
+
+    ``seen(now)`` on every sensor message; ``check(now)`` in the idle loop returns
+    the silence [s] once when it first exceeds ``stale_after_s`` (else None), and
+    ``seen`` returns the silence's length when input resumes after a stale period.
+    Silence before the first message or after ``end_of_stream`` is not staleness.
+    """
+
+    def __init__(self, stale_after_s: float):
+        if not stale_after_s > 0:
+            raise ValueError(f"stale_after_s must be > 0, got {stale_after_s!r}")
+        self.stale_after_s = float(stale_after_s)
+        self.last: float | None = None
+        self.stale = False
+        self.ended = False
+        self.events = 0
+        self.stale_s = 0.0
+
+    def seen(self, now: float) -> float | None:
+        resumed = None
+        if self.stale and self.last is not None:
+            resumed = now - self.last
+            self.stale_s += resumed
+            self.stale = False
+        self.last = now
+        return resumed
+
+    def check(self, now: float) -> float | None:
+        if self.last is None or self.ended or self.stale:
+            return None
+        silence = now - self.last
+        if silence > self.stale_after_s:
+            self.stale = True
+            self.events += 1
+            return silence
+        return None
 
 
 def scalar_diagnostics(diag: dict) -> dict:
@@ -188,6 +238,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--options", default=None,
                    help="matcher config overrides as JSON (default: the scenario's [experiment.matcher_options] for the label)")
     p.add_argument("--timeout", type=float, default=60.0, help="wait this long for the run description and the map [s]")
+    p.add_argument("--stale-after", type=float, default=STALE_AFTER_S,
+                   help=f"report sensor silence during the run longer than this as stale input [s] (default {STALE_AFTER_S})")
     p.add_argument("--id", dest="instance", default=None, help="instance id (default <label>-<pid>-<hex>)")
     p.add_argument("--log-level", default="INFO")
     add_zenoh_args(p)
@@ -210,6 +262,9 @@ def main(argv: list[str] | None = None) -> int:
         options_arg = json.loads(args.options) if args.options else None
     except json.JSONDecodeError as exc:
         print(f"gravnav serve matcher: error: --options is not JSON: {exc}", file=sys.stderr)
+        return 2
+    if not args.stale_after > 0:
+        print(f"gravnav serve matcher: error: --stale-after must be > 0 s, got {args.stale_after}", file=sys.stderr)
         return 2
     instance = args.instance or new_instance_id(label)
     with ServiceRuntime("matcher", config=zenoh_config_from_args(args), instance=instance, run_id=args.run, logger=log,
@@ -235,6 +290,7 @@ def main(argv: list[str] | None = None) -> int:
         log_event(log, "ready", matcher=label, name=name, map=maps.finest.name, seed=info.seed)
 
         pairer = EpochPairer()
+        watch = InputWatch(args.stale_after)
         epochs = n_fixes = 0
         eos_epochs: int | None = None
         last_activity = time.monotonic()
@@ -250,7 +306,11 @@ def main(argv: list[str] | None = None) -> int:
                         continue
                     if process.k_offset:
                         log_event(log, "joined_mid_run", matcher=label, k=process.k_offset, ins_seq=ins.seq)
+                gaps_before = sampler.gaps
                 sample = sampler.push(raw_epoch(ins, grav))
+                if sampler.gaps != gaps_before:
+                    log_event(log, "stream_gap", logging.WARNING, t_s=round(ins.t_ns / 1e9, 3), ins_seq=ins.seq,
+                              epochs_missing=sampler.epochs_missing, samples_skipped=sampler.samples_skipped)
                 if grav is not None:
                     process.grav_stamp = (grav.stamp_ns, received_ns.pop(grav.t_ns, None))
                 if sample is None:
@@ -270,7 +330,9 @@ def main(argv: list[str] | None = None) -> int:
 
         def finish(state: str = "done") -> None:
             detail = {"fixes": n_fixes, "epochs": epochs, "label": label, "name": name, "missing_gravity": pairer.missing_gravity,
-                      "orphan_gravity": pairer.orphan_gravity}
+                      "orphan_gravity": pairer.orphan_gravity, "stream_gaps": sampler.gaps,
+                      "epochs_missing": sampler.epochs_missing, "samples_skipped": sampler.samples_skipped,
+                      "input_stale_events": watch.events, "input_stale_s": round(watch.stale_s, 3)}
             status_pub.put(rt.status_message(state, detail))
             log_event(log, "stream_done", **detail, **rt.counters)
 
@@ -278,12 +340,23 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 recv_ns, msg = inbox.get(timeout=0.2)
             except queue.Empty:
+                silence = watch.check(time.monotonic())
+                if silence is not None:
+                    log_event(log, "input_stale", logging.WARNING, silent_s=round(silence, 3), epochs=epochs)
+                    status_pub.put(rt.status_message("running", {"event": "input_stale", "label": label,
+                                                                 "silent_s": round(silence, 3), "epochs": epochs}))
                 if eos_epochs is not None and not done and time.monotonic() - last_activity > EOS_IDLE_TIMEOUT_S:
                     process(pairer.flush())
                     finish()
                     done = True
                 continue
             last_activity = time.monotonic()
+            if isinstance(msg, (InsSolution, GravitySample)):
+                resumed = watch.seen(last_activity)
+                if resumed is not None:
+                    log_event(log, "input_resumed", silent_s=round(resumed, 3), epochs=epochs, **rt.counters)
+                    status_pub.put(rt.status_message("running", {"event": "input_resumed", "label": label,
+                                                                 "silent_s": round(resumed, 3), "epochs": epochs}))
             if isinstance(msg, InsSolution):
                 process(pairer.add_ins(msg))
             elif isinstance(msg, GravitySample):
@@ -294,6 +367,7 @@ def main(argv: list[str] | None = None) -> int:
             elif isinstance(msg, Control):
                 if msg.command == "end_of_stream":
                     eos_epochs = int(msg.detail.get(EOS_EPOCHS, 0))
+                    watch.ended = True
                 elif msg.command in ("shutdown", "stop"):
                     break
             if eos_epochs is not None and not done and epochs >= eos_epochs:

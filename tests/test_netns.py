@@ -94,17 +94,17 @@ def test_matchers_in_another_namespace_equal_the_single_host_run(two_hosts, tmp_
 
 
 def _bench_with_link_cut(ns_a: str, ns_b: str, out, *, cut_after_s: float, cut_for_s: float,
-                         realtime: float = 400.0) -> dict:
-    """A paced bench with ``ins`` in namespace A and ``pf`` in B; B's veth goes down for ``cut_for_s`` [s]."""
+                         realtime: float = 400.0, far: str = "pf") -> dict:
+    """A paced bench with ``ins`` in namespace A and ``far`` in B; B's veth goes down for ``cut_for_s`` [s]."""
     veth_b = "gvb" + ns_b[3:]
     script = textwrap.dedent(f"""
         import json, subprocess, threading, time
         from pathlib import Path
         from services.launcher import Bench, simulated_plan
-        plan = simulated_plan({PRESET!r}, out=Path({str(out)!r}), seed={SEED}, matchers=["ins", "pf"],
+        plan = simulated_plan({PRESET!r}, out=Path({str(out)!r}), seed={SEED}, matchers=["ins", {far!r}],
                               overrides=["trajectory.duration_h=1.5"], realtime={realtime}, timeout_s=300)
         plan.router_listen = "tcp/{ADDR_A}:7447"
-        plan.wrap = {{"matcher-pf": ["ip", "netns", "exec", {ns_b!r}]}}
+        plan.wrap = {{"matcher-{far}": ["ip", "netns", "exec", {ns_b!r}]}}
         cut = {{}}
         def cut_link():
             time.sleep({cut_after_s})
@@ -138,22 +138,68 @@ def test_a_link_cut_shorter_than_the_lease_loses_nothing(two_hosts, tmp_path):
     np.testing.assert_array_equal(tracks["pf"], offline["tracks"]["pf"])
 
 
-def test_a_link_cut_longer_than_the_lease_reconnects_and_the_loss_is_counted(two_hosts, tmp_path):
-    """14 s without the link (zenoh's lease is 10 s): the far matcher's session is dropped and reconnects by itself
-    (its final status reaches the evaluator), and what it lost is counted by sequence gaps and missing fixes.
+def _event_times(log_path, event: str) -> list[float]:
+    """Wall times [s since the epoch] of ``event=...`` lines in a service log."""
+    import datetime as dt
 
-    Known limit (issue 7, open): after the reconnect the matcher gets the control messages but not the rest of the
-    sensor stream, so it publishes no fixes after the cut; the loss is counted, not hidden."""
+    out = []
+    for line in log_path.read_text().splitlines():
+        if f"event={event} " in line + " " and line.startswith("ts="):
+            stamp = line[3:26]
+            out.append(dt.datetime.strptime(stamp, "%Y-%m-%d %H:%M:%S,%f").timestamp())
+    return out
+
+
+#: The far matcher of the long cut: one that matches from the first samples (the pf's window is 60 samples,
+#: longer than what is left of this 1.5-h run after the cut).
+FAR = "mpf"
+
+
+def test_a_link_cut_longer_than_the_lease_reconnects_and_the_loss_is_counted(two_hosts, tmp_path):
+    """14 s without the link (zenoh's lease is 10 s): the router drops the far matcher's session, the matcher
+    notices the silence by its own timeout (``input_stale``), its session reconnects by itself, the filter bridges
+    the lost epochs and resumes on the run's sample grid; what was lost is counted by sequence gaps, by the epochs
+    the matcher's sampler saw missing, and as the evaluator's outage window."""
     ns_a, ns_b = two_hosts
-    run = _bench_with_link_cut(ns_a, ns_b, tmp_path / "long", cut_after_s=3.0, cut_for_s=14.0, realtime=120.0)
+    out = tmp_path / "long"
+    run = _bench_with_link_cut(ns_a, ns_b, out, cut_after_s=3.0, cut_for_s=14.0, realtime=120.0, far=FAR)
     assert "up" in run["cut"]
     m = run["bus"]["matchers"]
-    outages = m["pf"]["outages"]
-    print(f"14-s cut: pf fixes {m['pf']['fixes_received']} of 91, sensor messages lost (gaps counted by pf) "
-          f"{m['pf']['sensor_gaps_seen_by_matcher']}, outages {[(o['k_first'], o['k_last']) for o in outages]}, "
-          f"ins fixes {m['ins']['fixes_received']}, wall {run['wall_s']:.1f} s")
+    far = m[FAR]
+    outages = [(o["k_first"], o["k_last"]) for o in far["outages"]]
+    log = out / "logs" / f"matcher-{FAR}.log"
+    stale, resumed = _event_times(log, "input_stale"), _event_times(log, "input_resumed")
+    recovery_s = resumed[0] - run["cut"]["up"] if resumed else float("nan")
+    print(f"14-s cut: {FAR} fixes {far['fixes_received']} of 91, outages {outages}, sensor messages lost (gaps counted by "
+          f"{FAR}) {far['sensor_gaps_seen_by_matcher']}, epochs missing {far.get('epochs_missing')}, fix messages lost {far['message_gaps']}, samples skipped "
+          f"{far.get('samples_skipped')}, stale reported {stale[0] - run['cut']['down'] if stale else float('nan'):.1f} s "
+          f"after the cut, input back {recovery_s:.1f} s after the link, ins fixes {m['ins']['fixes_received']}, "
+          f"wall {run['wall_s']:.1f} s")
     assert all(code == 0 for code in run["exit_codes"].values()), run["exit_codes"]
     assert m["ins"]["fixes_received"] == 91 and m["ins"]["message_gaps"] == 0  # the host that kept its link
-    assert m["pf"]["matcher_status"] == "done"  # it came back and finished the run
-    assert m["pf"]["sensor_gaps_seen_by_matcher"] > 0 and outages  # what was lost is counted
-
+    assert far["matcher_status"] == "done"  # it came back and finished the run
+    # the matcher's own timeout saw the silence, during the cut, and the input came back within seconds of the link
+    assert stale and run["cut"]["down"] < stale[0] < run["cut"]["up"] + 1.0
+    assert resumed and 0.0 < recovery_s < 12.0
+    assert far["input_stale_events"] >= 1 and far["input_stale_s"] > 5.0
+    # the loss is counted: sequence gaps, missing epochs, one outage window; fixes resume after it up to the end
+    assert far["sensor_gaps_seen_by_matcher"] > 0 and far["epochs_missing"] > 0 and far["samples_skipped"] > 0
+    assert len(outages) == 1 and outages[0][0] >= 2 and outages[0][1] < 80, outages
+    assert far["fixes_received"] == 91 - (outages[0][1] - outages[0][0] + 1)
+    # every missing fix is accounted for: a sample whose epochs were lost (skipped by the sampler) or a fix message
+    # published into the cut (a sequence gap of the fix stream)
+    assert far["samples_skipped"] + far["message_gaps"] == outages[0][1] - outages[0][0] + 1
+    # after the cut the filter goes on from its state, on the run's grid: fixes at k carry t = k * 60 s
+    tracks = np.load(out / "tracks" / f"{PRESET}-seed{SEED}.npz")
+    exp = load_experiment(PRESET, matchers=["ins", FAR], overrides={"trajectory": {"duration_h": 1.5}})
+    offline = run_task(exp.runs[0].scenario, SEED, exp.runs[0].cases)
+    k0 = outages[0][0]
+    np.testing.assert_array_equal(tracks[FAR][:k0], offline["tracks"][FAR][:k0])  # before the cut: the offline run
+    assert np.all(np.isnan(tracks[FAR][k0:outages[0][1] + 1]))
+    assert np.all(np.isfinite(tracks[FAR][outages[0][1] + 1:]))
+    # and it still corrects the INS after the cut (scored from sample 59 on, all after the cut)
+    rows = json.loads((out / "results.json").read_text())["matchers"]
+    off_rows = offline["rows"]
+    print(f"RMSE with the cut: {FAR} {rows[FAR]['rmse_m']:.0f} m (without a cut {off_rows[FAR]['rmse_m']:.0f} m), "
+          f"ins {rows['ins']['rmse_m']:.0f} m")
+    assert rows[FAR]["rmse_m"] < 0.7 * rows["ins"]["rmse_m"]

@@ -77,9 +77,9 @@ def test_q_step_is_the_belief_increment_covariance(belief):
     assert np.trace(other[-1].Q_step) > 1.5 * np.trace(samples[-1].Q_step)
 
 
-def test_streaming_equals_batch_and_gaps(belief):
+def test_streaming_equals_batch_and_a_gap_is_bridged_on_the_grid(belief):
     epochs = _stream(400)
-    epochs = epochs[:100] + epochs[250:]  # a 150 s gap
+    epochs = epochs[:100] + epochs[250:]  # epochs 100..249 lost (a 150-s gap)
     sampler = MatchingSampler(belief, match_interval_s=60.0)
     streamed = [s for s in (sampler.push(e) for e in epochs) if s is not None]
     batch = matching_samples(epochs, belief, match_interval_s=60.0)
@@ -87,10 +87,34 @@ def test_streaming_equals_batch_and_gaps(belief):
     for a, b in zip(streamed, batch):
         assert a.k == b.k and a.t == b.t and a.z == b.z and a.dt == b.dt
         assert np.array_equal(a.Q_step, b.Q_step) and np.array_equal(a.delta_s, b.delta_s)
-    ts = [s.t for s in batch]
-    assert ts[:3] == [0.0, 60.0, 250.0]
-    assert batch[2].dt == 190.0
-    assert ts[3] == 310.0
+    # the samples due at 120, 180 and 240 s fell into the gap: skipped, and the next one is on the grid with its k
+    assert [(s.k, s.t) for s in batch] == [(0, 0.0), (1, 60.0), (5, 300.0), (6, 360.0)]
+    assert batch[2].dt == 240.0
+    assert batch[2].z == pytest.approx(np.mean([2.0 * t for t in list(range(61, 100)) + list(range(250, 301))]))
+    assert np.allclose(batch[2].delta_s, epochs[-100].p_ins - epochs[60].p_ins)  # epoch t=300 minus t=60
+    assert (sampler.gaps, sampler.epochs_missing, sampler.samples_skipped) == (1, 150, 3)
+    # the belief propagation is carried across the gap: same Q_step as the uninterrupted stream over 60..300 s
+    ref = InsCovariancePropagator(InsErrorModel(InsGrade(), 30.0))
+    for i in range(300):
+        if i == 60:
+            ref.mark()
+        ref.advance(0.3, 1.0)
+    assert np.allclose(batch[2].Q_step, ref.increment_covariance(), rtol=1e-8, atol=1e-9)
+    # a short gap inside an interval skips nothing; the sample keeps its time
+    short = _stream(200)
+    short = short[:70] + short[75:]
+    got = matching_samples(short, belief, match_interval_s=60.0)
+    assert [(s.k, s.t) for s in got] == [(0, 0.0), (1, 60.0), (2, 120.0), (3, 180.0)]
+    assert np.array_equal(got[2].delta_s, short[115].p_ins - short[60].p_ins)
+
+
+def test_a_stream_without_gaps_is_not_changed_by_the_gap_logic(belief):
+    epochs = _stream(700, dt=7.0)  # the interval (60 s) is not a multiple of the epoch period (7 s)
+    samples = matching_samples(epochs, belief, match_interval_s=60.0)
+    assert [s.t for s in samples[:4]] == [0.0, 63.0, 126.0, 189.0]  # the interval rule: t - t_last >= 60
+    assert [s.k for s in samples] == list(range(len(samples)))
+    with pytest.raises(ValueError, match="epoch_period_s"):
+        MatchingSampler(belief, epoch_period_s=0.0)
 
 
 def test_rejects_time_going_backwards_and_bad_interval(belief):

@@ -97,7 +97,8 @@ def matching_sampler_for(config: ScenarioConfig, maps: MultiScaleMap) -> Matchin
     """
     if config.sampling.match_interval_s == "auto":
         config = resolve_cruise(config)
-    return MatchingSampler(belief_model_for(config, maps), match_interval_s=config.sampling.match_interval_s)
+    return MatchingSampler(belief_model_for(config, maps), match_interval_s=config.sampling.match_interval_s,
+                           epoch_period_s=1.0 / config.sampling.sample_rate_hz)
 
 
 def latitude_of(ref: GravityMap) -> float:
