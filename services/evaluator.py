@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import queue
 import sys
 import threading
 import time
@@ -266,18 +267,30 @@ def main(argv: list[str] | None = None) -> int:
         status_pub = rt.publisher(keys.status(args.run, "evaluator"))
         activity = {"t": time.monotonic(), "first_ns": None}
 
+        # Scored fixes wait here for the main thread, which publishes their metrics. A zenoh callback never
+        # publishes itself: a BLOCK put from a callback can wait on the very link whose reading it holds up.
+        to_publish: queue.SimpleQueue = queue.SimpleQueue()
+
         def publish_metrics(fix: Fix) -> None:
             err, rmse, n = book.score(fix)
             metrics_pub.put(rt.stamper.make(Metrics, matcher=fix.matcher, k=fix.k, error_m=err, rmse_m=rmse, n=n))
 
+        def publish_pending() -> None:
+            while True:
+                try:
+                    fix = to_publish.get_nowait()
+                except queue.Empty:
+                    return
+                publish_metrics(fix)
+
         def on_truth(msg: Truth) -> None:
             for f in book.add_truth(msg):
-                publish_metrics(f)
+                to_publish.put(f)
 
         def on_fix(msg: Fix) -> None:
             activity["t"] = time.monotonic()
             if book.add_fix(msg):
-                publish_metrics(msg)
+                to_publish.put(msg)
 
         def on_status(msg: ServiceStatus) -> None:
             label = str(msg.detail.get("label", ""))
@@ -308,6 +321,7 @@ def main(argv: list[str] | None = None) -> int:
                 return book.eos is not None
 
         while not rt.stop_requested.is_set():
+            publish_pending()
             if complete():
                 break
             if book.eos is not None and time.monotonic() - activity["t"] > args.finish_timeout:
@@ -318,6 +332,7 @@ def main(argv: list[str] | None = None) -> int:
         if rt.stop_requested.is_set() and not complete():
             log_event(log, "stopped_before_complete", logging.WARNING)
             return 0
+        publish_pending()
         bus = bus_section(rt, book, labels, time.monotonic() - t_start, [s.t for s in samples])
         results = write_run(out, info, world, samples, book, labels, bus)
         status_pub.put(rt.status_message("done", {"results": str(out / "results.json"),
