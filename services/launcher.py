@@ -165,6 +165,9 @@ class BenchPlan:
     foxglove : bool
         Start the recorder with ``--foxglove``: the session file also gets the
         Foxglove JSON channels (positions, fixes, the map as a grid).
+    checkpoints : bool
+        Start the matchers with ``--checkpoint-dir <out>/checkpoints``: a matcher
+        restarted after a crash goes on from its last checkpoint (default True).
     """
 
     run_id: str
@@ -182,6 +185,7 @@ class BenchPlan:
     scenario: object = None  # the resolved ScenarioConfig when known (progress display)
     on_started: object = None  # optional callable(bench) run right after `start` is sent (fault-injection tests)
     foxglove: bool = False
+    checkpoints: bool = True
 
 
 class Bench:
@@ -248,8 +252,9 @@ class Bench:
                                                                                "--matchers", ",".join(self.all_labels), *z]))
         foxglove = ["--foxglove"] if p.foxglove else []
         self.spawn("recorder", "recorder", self._module("services.recorder", [*run, "--out", str(p.out / "session.mcap"), *foxglove, *z]))
+        ckpt = ["--checkpoint-dir", str(p.out / "checkpoints")] if p.checkpoints else []
         for label in p.labels:
-            self.spawn(f"matcher-{label}", "matcher", self._module("services.matcher", [*run, "--matcher", label, *z]))
+            self.spawn(f"matcher-{label}", "matcher", self._module("services.matcher", [*run, "--matcher", label, *ckpt, *z]))
         for label, template in p.external.items():
             cmd = template.format(connect=self.endpoint, run=p.run_id, label=label, python=sys.executable)
             self.spawn(f"matcher-{label}", "matcher", ["/bin/sh", "-c", cmd])

@@ -31,6 +31,15 @@ during a run is logged (``event=input_stale``) and announced as a ``running``
 status with ``detail["event"] = "input_stale"``, and the resumption (with the
 silence's length and the epochs lost) likewise as ``input_resumed``.
 
+With ``--checkpoint-dir`` the service writes its whole state (matcher, sampler,
+pairer, counters; the map left out, ``gravnav.checkpoint``) at most every
+``--checkpoint-every`` seconds after a fix, atomically, to
+``<dir>/<run>-<label>.ckpt``, and removes it when the run is done. Restarted with
+the same arguments after a crash, it finds the checkpoint of its run and label and
+goes on from it (``event=restored``): the filter keeps what it had learned, and the
+epochs lost between the checkpoint and the restart are bridged like a link cut.
+Without a usable checkpoint it rejoins as below.
+
 A matcher started mid-run (restarted after a crash) knows it by the first INS
 message it sees (``seq`` > 0): it re-initializes around the INS solution at the
 next epoch on the run's matching grid and numbers its fixes with the run's ``k``
@@ -49,6 +58,7 @@ import logging
 import queue
 import sys
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -64,6 +74,15 @@ FIRST_FIX_WAIT_S = 10.0
 EOS_IDLE_TIMEOUT_S = 5.0
 #: Sensor silence during a run longer than this is reported as stale input [s] (``--stale-after``).
 STALE_AFTER_S = 5.0
+#: Write a checkpoint at most this often [s] (``--checkpoint-every``).
+CHECKPOINT_EVERY_S = 2.0
+
+
+def checkpoint_path(directory, run_id: str, label: str):
+    """``<directory>/<run_id>-<label>.ckpt``: where the matcher of ``label`` keeps its checkpoint of ``run_id``."""
+    from pathlib import Path
+
+    return Path(directory) / f"{run_id}-{label}.ckpt"
 
 
 class InputWatch:
@@ -169,6 +188,34 @@ class EpochPairer:
         return out
 
 
+@dataclass
+class RunState:
+    """What a matcher service carries through a run, and what its checkpoint holds.
+
+    Attributes
+    ----------
+    matcher : gravnav.matchers.base.Matcher
+    sampler : gravnav.sampling.MatchingSampler
+    pairer : EpochPairer
+    epochs : int
+        Raw epochs processed.
+    n_fixes : int
+        Fixes published.
+    k_offset : int or None
+        The run's ``k`` of this matcher's first sample (:func:`join_offset`); None before the first epoch.
+    last_k : int or None
+        The run's ``k`` of the last fix published.
+    """
+
+    matcher: object
+    sampler: object
+    pairer: EpochPairer
+    epochs: int = 0
+    n_fixes: int = 0
+    k_offset: int | None = None
+    last_k: int | None = None
+
+
 def raw_epoch(ins: InsSolution, grav: GravitySample | None):
     """The library's :class:`~gravnav.sampling.RawEpoch` of a paired INS and gravity message."""
     from gravnav.sampling import RawEpoch
@@ -240,6 +287,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout", type=float, default=60.0, help="wait this long for the run description and the map [s]")
     p.add_argument("--stale-after", type=float, default=STALE_AFTER_S,
                    help=f"report sensor silence during the run longer than this as stale input [s] (default {STALE_AFTER_S})")
+    p.add_argument("--checkpoint-dir", default=None,
+                   help="write checkpoints here and resume from this run's checkpoint after a restart (default: none)")
+    p.add_argument("--checkpoint-every", type=float, default=CHECKPOINT_EVERY_S,
+                   help=f"at most one checkpoint per this many seconds [s] (default {CHECKPOINT_EVERY_S})")
     p.add_argument("--id", dest="instance", default=None, help="instance id (default <label>-<pid>-<hex>)")
     p.add_argument("--log-level", default="INFO")
     add_zenoh_args(p)
@@ -247,6 +298,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from gravnav.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
     from gravnav.matchers.base import mark_coverage
     from gravnav.matchers.registry import make_matcher
     from gravnav.scenario.world import matcher_rng, matching_sampler_for
@@ -263,9 +315,10 @@ def main(argv: list[str] | None = None) -> int:
     except json.JSONDecodeError as exc:
         print(f"gravnav serve matcher: error: --options is not JSON: {exc}", file=sys.stderr)
         return 2
-    if not args.stale_after > 0:
-        print(f"gravnav serve matcher: error: --stale-after must be > 0 s, got {args.stale_after}", file=sys.stderr)
-        return 2
+    for flag, value in (("--stale-after", args.stale_after), ("--checkpoint-every", args.checkpoint_every)):
+        if not value > 0:
+            print(f"gravnav serve matcher: error: {flag} must be > 0 s, got {value}", file=sys.stderr)
+            return 2
     instance = args.instance or new_instance_id(label)
     with ServiceRuntime("matcher", config=zenoh_config_from_args(args), instance=instance, run_id=args.run, logger=log,
                         announce=False) as rt:
@@ -273,8 +326,17 @@ def main(argv: list[str] | None = None) -> int:
         config = scenario_from_run_info(info)
         options = options_arg if options_arg is not None else dict(config.experiment.matcher_options.get(label, {}))
         maps = fetch_multiscale_map(rt.session, map_name_for(config.map), timeout_s=args.timeout)
-        matcher = make_matcher(name, maps, matcher_rng(info.seed, label), options)
-        sampler = matching_sampler_for(config, maps)
+        state = RunState(matcher=make_matcher(name, maps, matcher_rng(info.seed, label), options),
+                         sampler=matching_sampler_for(config, maps), pairer=EpochPairer())
+        ckpt = checkpoint_path(args.checkpoint_dir, args.run, label) if args.checkpoint_dir else None
+        if ckpt is not None and ckpt.exists():
+            try:
+                saved = load_checkpoint(ckpt, maps, run_id=args.run, label=label, name=name, options=options)
+                state = saved["state"]
+                log_event(log, "restored", matcher=label, checkpoint=str(ckpt), k=state.last_k, epochs=state.epochs,
+                          fixes=state.n_fixes, age_s=round(time.time() - saved["written_unix_s"], 3))
+            except CheckpointError as exc:
+                log_event(log, "checkpoint_unusable", logging.WARNING, checkpoint=str(ckpt), error=str(exc))
         fix_pub = rt.publisher(keys.fix(args.run, label))
         status_pub = rt.publisher(keys.status(args.run, "matcher"))
 
@@ -289,52 +351,74 @@ def main(argv: list[str] | None = None) -> int:
         rt.announce()
         log_event(log, "ready", matcher=label, name=name, map=maps.finest.name, seed=info.seed)
 
-        pairer = EpochPairer()
         watch = InputWatch(args.stale_after)
-        epochs = n_fixes = 0
         eos_epochs: int | None = None
         last_activity = time.monotonic()
         done = False
+        checkpoints = {"written": 0, "last": time.monotonic(), "bytes": 0}
+        grav_stamp = [None, None]  # publication stamp of the newest gravity sample, and when it came [ns]
+        received_ns: dict[int, int] = {}  # gravity t_ns -> when the callback got it [ns]
+
+        def write_checkpoint() -> None:
+            nonlocal ckpt
+            t0 = time.perf_counter()
+            try:
+                size = save_checkpoint(ckpt, {"run_id": args.run, "label": label, "name": name, "options": options,
+                                              "state": state}, maps)
+            except Exception as exc:  # a checkpoint that cannot be written never costs the run: stop writing them
+                log_event(log, "checkpoint_failed", logging.ERROR, checkpoint=str(ckpt), error=repr(exc)[:300])
+                ckpt.unlink(missing_ok=True)  # an older checkpoint would resume the wrong state
+                ckpt = None
+                return
+            checkpoints.update(written=checkpoints["written"] + 1, last=time.monotonic(), bytes=size)
+            if checkpoints["written"] == 1:
+                log_event(log, "checkpoint_written", checkpoint=str(ckpt), bytes=size,
+                          ms=round((time.perf_counter() - t0) * 1e3, 2))
 
         def process(pairs) -> None:
-            nonlocal epochs, n_fixes
+            sampler, matcher = state.sampler, state.matcher
             for ins, grav in pairs:
-                epochs += 1
-                if process.k_offset is None:
-                    process.k_offset = join_offset(ins, sampler.match_interval_s)
-                    if process.k_offset is None:
+                state.epochs += 1
+                if state.k_offset is None:
+                    state.k_offset = join_offset(ins, sampler.match_interval_s)
+                    if state.k_offset is None:
                         continue
-                    if process.k_offset:
-                        log_event(log, "joined_mid_run", matcher=label, k=process.k_offset, ins_seq=ins.seq)
+                    if state.k_offset:
+                        log_event(log, "joined_mid_run", matcher=label, k=state.k_offset, ins_seq=ins.seq)
                 gaps_before = sampler.gaps
                 sample = sampler.push(raw_epoch(ins, grav))
                 if sampler.gaps != gaps_before:
                     log_event(log, "stream_gap", logging.WARNING, t_s=round(ins.t_ns / 1e9, 3), ins_seq=ins.seq,
                               epochs_missing=sampler.epochs_missing, samples_skipped=sampler.samples_skipped)
                 if grav is not None:
-                    process.grav_stamp = (grav.stamp_ns, received_ns.pop(grav.t_ns, None))
+                    grav_stamp[:] = (grav.stamp_ns, received_ns.pop(grav.t_ns, None))
                 if sample is None:
                     continue
                 t0 = time.perf_counter()
                 fix = matcher.reset(sample) if sample.k == 0 else matcher.step(sample)
                 ms = (time.perf_counter() - t0) * 1e3
                 mark_coverage(fix, maps)
-                if n_fixes == 0 and not fix_pub.wait_for_subscribers(FIRST_FIX_WAIT_S):
+                if state.n_fixes == 0 and not fix_pub.wait_for_subscribers(FIRST_FIX_WAIT_S):
                     log_event(log, "no_fix_subscriber", logging.WARNING, waited_s=FIRST_FIX_WAIT_S)
-                fix_pub.put(fix_message(rt.stamper, label, fix, ms, *process.grav_stamp, k_offset=process.k_offset))
-                n_fixes += 1
+                msg = fix_message(rt.stamper, label, fix, ms, *grav_stamp, k_offset=state.k_offset)
+                fix_pub.put(msg)
+                state.n_fixes += 1
+                state.last_k = msg.k
+                if ckpt is not None and time.monotonic() - checkpoints["last"] >= args.checkpoint_every:
+                    write_checkpoint()
 
-        process.grav_stamp = (None, None)
-        process.k_offset = None  # the run's k of this matcher's first sample (see join_offset)
-        received_ns: dict[int, int] = {}  # gravity t_ns -> when the callback got it [ns]
-
-        def finish(state: str = "done") -> None:
-            detail = {"fixes": n_fixes, "epochs": epochs, "label": label, "name": name, "missing_gravity": pairer.missing_gravity,
-                      "orphan_gravity": pairer.orphan_gravity, "stream_gaps": sampler.gaps,
-                      "epochs_missing": sampler.epochs_missing, "samples_skipped": sampler.samples_skipped,
-                      "input_stale_events": watch.events, "input_stale_s": round(watch.stale_s, 3)}
-            status_pub.put(rt.status_message(state, detail))
+        def finish(status: str = "done") -> None:
+            sampler, pairer = state.sampler, state.pairer
+            detail = {"fixes": state.n_fixes, "epochs": state.epochs, "label": label, "name": name,
+                      "missing_gravity": pairer.missing_gravity, "orphan_gravity": pairer.orphan_gravity,
+                      "stream_gaps": sampler.gaps, "epochs_missing": sampler.epochs_missing,
+                      "samples_skipped": sampler.samples_skipped, "input_stale_events": watch.events,
+                      "input_stale_s": round(watch.stale_s, 3), "checkpoints": checkpoints["written"],
+                      "checkpoint_bytes": checkpoints["bytes"]}
+            status_pub.put(rt.status_message(status, detail))
             log_event(log, "stream_done", **detail, **rt.counters)
+            if ckpt is not None:
+                ckpt.unlink(missing_ok=True)  # the run is done: nothing to resume
 
         while not rt.stop_requested.is_set():
             try:
@@ -342,11 +426,11 @@ def main(argv: list[str] | None = None) -> int:
             except queue.Empty:
                 silence = watch.check(time.monotonic())
                 if silence is not None:
-                    log_event(log, "input_stale", logging.WARNING, silent_s=round(silence, 3), epochs=epochs)
+                    log_event(log, "input_stale", logging.WARNING, silent_s=round(silence, 3), epochs=state.epochs)
                     status_pub.put(rt.status_message("running", {"event": "input_stale", "label": label,
-                                                                 "silent_s": round(silence, 3), "epochs": epochs}))
+                                                                 "silent_s": round(silence, 3), "epochs": state.epochs}))
                 if eos_epochs is not None and not done and time.monotonic() - last_activity > EOS_IDLE_TIMEOUT_S:
-                    process(pairer.flush())
+                    process(state.pairer.flush())
                     finish()
                     done = True
                 continue
@@ -354,27 +438,30 @@ def main(argv: list[str] | None = None) -> int:
             if isinstance(msg, (InsSolution, GravitySample)):
                 resumed = watch.seen(last_activity)
                 if resumed is not None:
-                    log_event(log, "input_resumed", silent_s=round(resumed, 3), epochs=epochs, **rt.counters)
+                    log_event(log, "input_resumed", silent_s=round(resumed, 3), epochs=state.epochs, **rt.counters)
                     status_pub.put(rt.status_message("running", {"event": "input_resumed", "label": label,
-                                                                 "silent_s": round(resumed, 3), "epochs": epochs}))
+                                                                 "silent_s": round(resumed, 3), "epochs": state.epochs}))
             if isinstance(msg, InsSolution):
-                process(pairer.add_ins(msg))
+                process(state.pairer.add_ins(msg))
             elif isinstance(msg, GravitySample):
                 if len(received_ns) > QUEUE_SIZE:  # orphans (INS lost): forget them
                     received_ns.clear()
                 received_ns[msg.t_ns] = recv_ns
-                process(pairer.add_gravity(msg))
+                process(state.pairer.add_gravity(msg))
             elif isinstance(msg, Control):
                 if msg.command == "end_of_stream":
                     eos_epochs = int(msg.detail.get(EOS_EPOCHS, 0))
                     watch.ended = True
                 elif msg.command in ("shutdown", "stop"):
                     break
-            if eos_epochs is not None and not done and epochs >= eos_epochs:
+            if eos_epochs is not None and not done and state.epochs >= eos_epochs:
                 finish()
                 done = True
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # run from the importable module, so a checkpoint's classes are services.matcher.*, whichever way it was started
+    from services.matcher import main as _main
+
+    sys.exit(_main())

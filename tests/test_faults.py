@@ -8,15 +8,17 @@
 * the router killed and restarted on the same port: zenoh clients reconnect on
   their own, messages flow again within seconds, the loss is counted by
   sequence gaps;
-* in one paced bench run (``strong`` cut to 1.5 h, matchers ins, tercom, pf):
-  the map service killed right after the stream starts (the matchers hold the
-  map in memory: ins and tercom give the offline fixes, all of them; the map
-  service restarted with the same command line announces itself again), then
-  matcher pf killed mid-stream and restarted: it fetches its map from the
-  restarted service, re-initializes around the INS solution at the next sample
-  of the run's grid and publishes with the run's ``k``
-  (``services.matcher.join_offset``); the evaluator scores the outage as one
-  window of missing fixes, the fixes before it are the offline ones.
+* in one paced bench run (``strong`` cut to 1.5 h, matchers ins, tercom, pf,
+  sitan): the map service killed right after the stream starts (the matchers
+  hold the map in memory: ins and tercom give the offline fixes, all of them; the
+  map service restarted with the same command line announces itself again), then
+  two matchers killed mid-stream and restarted with their command line, fetching
+  their map from the restarted service: pf goes on from the checkpoint it wrote
+  (``gravnav.checkpoint``; the epochs lost since are bridged by its sampler), and
+  sitan, its checkpoint removed, re-initializes around the INS solution at the
+  next sample of the run's grid (``services.matcher.join_offset``). Both publish
+  with the run's ``k``; the evaluator scores each outage as one window of missing
+  fixes, and the fixes before it are the offline ones.
 
 Each test prints the figure it measured. Every wait is bounded.
 """
@@ -38,6 +40,8 @@ import zenoh
 
 from gravnav.experiment.plan import load_experiment
 from gravnav.experiment.runner import run_task
+from gravnav.matchers.registry import make_matcher
+from gravnav.scenario.world import build_world, matcher_rng, matching_sampler_for
 from messages import keys
 from messages.codec import decode, encode
 from messages.sequence import SequenceTracker, Stamper
@@ -220,28 +224,55 @@ def _listening(port: int) -> bool:
 # ------------------------------------------------------------------ services killed mid-run in one bench
 PRESET = "strong"
 SEED = 3
-MATCHERS = ["ins", "tercom", "pf"]
+MATCHERS = ["ins", "tercom", "pf", "sitan"]
 REALTIME = 300.0  # 1.5 h of run clock in 18 s: room to kill and restart services mid-stream
-KILL_PF_AT_FIXES = 30
+#: Matcher killed -> (fixes it has published when it is killed, restarted with its checkpoint).
+KILLS = {"pf": (30, True), "sitan": (42, False)}
 
 
 def _liveliness_ids(session: zenoh.Session, service: str) -> list[str]:
     return [str(r.ok.key_expr) for r in session.liveliness().get(f"gravnav/alive/{service}/**", timeout=1.0) if r.ok]
 
 
+def _kill_and_restart_matcher(bench: Bench, label: str, at_fixes: int, keep_checkpoint: bool, seen: list,
+                              events: dict) -> None:
+    """SIGKILL matcher ``label`` once it has published ``at_fixes`` fixes and start it again with the same argv."""
+    assert wait_until(lambda: bench.progress.get(label, 0) >= at_fixes, 60.0), f"{label} made no progress"
+    child = next(c for c in bench.children if c.name == f"matcher-{label}")
+    bench.children.remove(child)  # its -9 is the fault we inject, not a bench failure
+    mine = [x for x in seen if x[1] == label]
+    first = mine[0][2]
+    os.killpg(child.proc.pid, signal.SIGKILL)
+    ev = events[label] = {"killed_rc": child.proc.wait(10)}
+    t_kill = time.monotonic()
+    ev["last_k_before"] = max(k for _, lab, p, k in seen if lab == label and p == first)
+    ckpt = bench.plan.out / "checkpoints" / f"{bench.plan.run_id}-{label}.ckpt"
+    ev["checkpoint_existed"] = ckpt.exists()
+    if not keep_checkpoint:
+        ckpt.unlink(missing_ok=True)
+    bench.spawn(f"matcher-{label}-restarted", "matcher", child.argv)
+    ev["back"] = wait_until(lambda: any(lab == label and p != first for _, lab, p, _ in seen), 40.0, step_s=0.05)
+    t_back, _, _, k_back = next(x for x in seen if x[1] == label and x[2] != first)
+    ev.update(rejoin_s=t_back - t_kill, first_k_after=k_back)
+
+
 def _inject_faults(events: dict):
-    """The bench hook: SIGKILL the map service and restart it, then the same for matcher ``pf``."""
+    """The bench hook: SIGKILL the map service and restart it, then the same for matchers ``pf`` and ``sitan``."""
 
     def hook(bench: Bench) -> None:
         run = bench.plan.run_id
-        seen: list[tuple[float, str, int]] = []  # (arrival, publisher, k) of every pf fix
+        seen: list[tuple[float, str, str, int]] = []  # (arrival, label, publisher, k) of every fix
+
+        def on_fix(smp) -> None:
+            m = decode(smp.payload.to_bytes())
+            seen.append((time.monotonic(), m.matcher, m.publisher, m.k))
+
         with zenoh.open(zenoh_config("client", connect=[bench.endpoint])) as s:
-            sub = s.declare_subscriber(keys.fix(run, "pf"), lambda smp: seen.append(
-                (time.monotonic(), (m := decode(smp.payload.to_bytes())).publisher, m.k)))
+            sub = s.declare_subscriber(keys.fix_all(run), on_fix)
             try:
                 # the map service: the matchers hold their map; a restarted one announces itself again
                 child = next(c for c in bench.children if c.name == "map")
-                bench.children.remove(child)  # its -9 is the fault we inject, not a bench failure
+                bench.children.remove(child)
                 os.killpg(child.proc.pid, signal.SIGKILL)
                 events["map_killed_rc"] = child.proc.wait(10)
                 t0 = time.monotonic()
@@ -249,19 +280,10 @@ def _inject_faults(events: dict):
                 events["map_back"] = wait_until(
                     lambda: any(f"-{again.proc.pid}-" in i for i in _liveliness_ids(s, "map")), 30.0, step_s=0.1)
                 events["map_restart_s"] = time.monotonic() - t0
-                # matcher pf, mid-stream: it rejoins with the run's k (and fetches its map from the restarted service)
-                assert wait_until(lambda: bench.progress.get("pf", 0) >= KILL_PF_AT_FIXES, 60.0), "pf made no progress"
-                child = next(c for c in bench.children if c.name == "matcher-pf")
-                bench.children.remove(child)
-                first = seen[0][1]
-                os.killpg(child.proc.pid, signal.SIGKILL)
-                events["pf_killed_rc"] = child.proc.wait(10)
-                t_kill = time.monotonic()
-                events["last_k_before"] = max(k for _, p, k in seen if p == first)
-                bench.spawn("matcher-pf-restarted", "matcher", child.argv)
-                events["pf_back"] = wait_until(lambda: any(p != first for _, p, _ in seen), 40.0, step_s=0.05)
-                t_back, _, k_back = next(x for x in seen if x[1] != first)
-                events.update(rejoin_s=t_back - t_kill, first_k_after=k_back)
+                # the matchers, mid-stream (fetching their map from the restarted service): pf goes on from its
+                # checkpoint, sitan (checkpoint removed) re-initializes around the INS with the run's k
+                for label, (at_fixes, keep) in KILLS.items():
+                    _kill_and_restart_matcher(bench, label, at_fixes, keep, seen, events)
             finally:
                 sub.undeclare()
 
@@ -278,6 +300,7 @@ def faulty_bench(tmp_path_factory):
     t0 = time.monotonic()
     results = Bench(plan).run()
     events["bench_s"] = time.monotonic() - t0
+    events["out"] = out
     tracks = np.load(out / "tracks" / f"{PRESET}-seed{SEED}.npz")
     exp = load_experiment(PRESET, matchers=MATCHERS, overrides={"trajectory": {"duration_h": 1.5}})
     offline = run_task(exp.runs[0].scenario, SEED, exp.runs[0].cases)
@@ -298,34 +321,76 @@ def test_matchers_keep_their_map_when_the_map_service_dies(faulty_bench, capsys)
         np.testing.assert_array_equal(tracks[label], offline["tracks"][label], err_msg=label)
 
 
-@pytest.mark.slow
-def test_a_killed_matcher_rejoins_and_the_outage_is_scored_as_missing(faulty_bench, capsys):
-    events, results, tracks, offline = faulty_bench
-    missing = np.flatnonzero(~np.isfinite(tracks["pf"]).all(axis=1))
-    row = results["matchers"]["pf"]
-    err = np.hypot(*(tracks["pf"] - tracks["truth"]).T)
-    rest = err[int(missing.max()) + 1:] if missing.size else err
-    with capsys.disabled():
-        print(f"\nmatcher pf SIGKILL after fix k={events.get('last_k_before')} (exit {events.get('pf_killed_rc')}): "
-              f"first fix of the restarted one k={events.get('first_k_after')}, "
-              f"{events.get('rejoin_s', float('nan')):.2f} s after the kill; evaluator: outage "
-              f"k={missing.min() if missing.size else None}..{missing.max() if missing.size else None} "
-              f"({missing.size} missing of {len(tracks['pf'])}), pf fixes {row['fixes']}, rmse {row['rmse_m']:.1f} m "
-              f"(offline, no outage: {offline['rows']['pf']['rmse_m']:.1f} m); after the rejoin {rest.size} fixes, "
-              f"error first {rest[0]:.0f} m, last {rest[-1]:.0f} m, rms {np.sqrt(np.mean(rest ** 2)):.0f} m")
-    assert events["pf_killed_rc"] == -signal.SIGKILL and events["pf_back"], events
-    assert results["bench"]["exit_codes"].get("matcher-pf-restarted") == 0, results["bench"]["exit_codes"]
-    # the outage is one window of missing fixes between the last fix before the kill and the rejoin
+def _outage_checks(label: str, events: dict, results: dict, tracks, offline) -> tuple[int, int]:
+    """The outage of a killed matcher is one window of missing fixes, reported by the evaluator; returns it."""
+    ev = events[label]
+    assert ev["killed_rc"] == -signal.SIGKILL and ev["back"], ev
+    assert results["bench"]["exit_codes"].get(f"matcher-{label}-restarted") == 0, results["bench"]["exit_codes"]
+    missing = np.flatnonzero(~np.isfinite(tracks[label]).all(axis=1))
     assert missing.size > 0
     lo, hi = int(missing.min()), int(missing.max())
     assert np.array_equal(missing, np.arange(lo, hi + 1))
-    assert lo == events["last_k_before"] + 1 and hi == events["first_k_after"] - 1
-    np.testing.assert_array_equal(tracks["pf"][:lo], offline["tracks"]["pf"][:lo])  # before: the offline fixes
-    assert hi + 1 < len(tracks["pf"]) and np.isfinite(tracks["pf"][hi + 1:]).all()  # after: publishing to the end
-    assert row["fixes"] == len(tracks["pf"]) - missing.size
-    # and the evaluator reports that window itself
-    reported = results["bus"]["matchers"]["pf"]["outages"]
+    assert lo == ev["last_k_before"] + 1 and hi == ev["first_k_after"] - 1
+    np.testing.assert_array_equal(tracks[label][:lo], offline["tracks"][label][:lo])  # before: the offline fixes
+    assert hi + 1 < len(tracks[label]) and np.isfinite(tracks[label][hi + 1:]).all()  # after: publishing to the end
+    assert results["matchers"][label]["fixes"] == len(tracks[label]) - missing.size
+    reported = results["bus"]["matchers"][label]["outages"]
     assert [(o["k_first"], o["k_last"]) for o in reported] == [(lo, hi)], reported
+    return lo, hi
+
+
+def _after(label: str, hi: int, tracks) -> np.ndarray:
+    return np.hypot(*(tracks[label][hi + 1:] - tracks["truth"][hi + 1:]).T)
+
+
+@pytest.mark.slow
+def test_a_killed_matcher_goes_on_from_its_checkpoint(faulty_bench, capsys):
+    events, results, tracks, offline = faulty_bench
+    ev, row = events["pf"], results["matchers"]["pf"]
+    lo, hi = _outage_checks("pf", events, results, tracks, offline)
+    rest = _after("pf", hi, tracks)
+    log = (events["out"] / "logs" / "matcher-pf-restarted.log").read_text()
+    restored = [line for line in log.splitlines() if "event=restored" in line]
+    with capsys.disabled():
+        print(f"\nmatcher pf SIGKILL after fix k={ev['last_k_before']} (exit {ev['killed_rc']}), restarted from its "
+              f"checkpoint ({restored[0].split('event=restored ')[1] if restored else 'none'}): first fix k="
+              f"{ev['first_k_after']}, {ev['rejoin_s']:.2f} s after the kill; outage k={lo}..{hi} ({hi - lo + 1} "
+              f"missing of 91); rmse {row['rmse_m']:.1f} m (offline, no outage: {offline['rows']['pf']['rmse_m']:.1f} m, "
+              f"ins {results['matchers']['ins']['rmse_m']:.1f} m); after the rejoin {rest.size} fixes, rms "
+              f"{np.sqrt(np.mean(rest ** 2)):.0f} m")
+    assert ev["checkpoint_existed"] and restored, "the restarted pf did not go on from its checkpoint"
+    assert "event=joined_mid_run" not in log
+    # it kept what it had learned: its 60-sample window completes and it matches (re-initialized, it would coast on
+    # the INS to the end of this short run: its fixes would be the INS positions), and it beats the INS
+    assert np.max(np.hypot(*(tracks["pf"][hi + 1:] - tracks["ins"][hi + 1:]).T)) > 50.0
+    assert row["rmse_m"] < results["matchers"]["ins"]["rmse_m"]
+    assert not (events["out"] / "checkpoints" / f"{results['run_id']}-pf.ckpt").exists()  # removed when done
+
+
+@pytest.mark.slow
+def test_a_killed_matcher_without_checkpoint_rejoins_around_the_ins(faulty_bench, capsys):
+    events, results, tracks, offline = faulty_bench
+    ev, row = events["sitan"], results["matchers"]["sitan"]
+    lo, hi = _outage_checks("sitan", events, results, tracks, offline)
+    rest = _after("sitan", hi, tracks)
+    log = (events["out"] / "logs" / "matcher-sitan-restarted.log").read_text()
+    with capsys.disabled():
+        print(f"\nmatcher sitan SIGKILL after fix k={ev['last_k_before']} (exit {ev['killed_rc']}), restarted without "
+              f"a checkpoint: first fix k={ev['first_k_after']}, {ev['rejoin_s']:.2f} s after the kill; outage "
+              f"k={lo}..{hi} ({hi - lo + 1} missing of 91); rmse {row['rmse_m']:.1f} m (offline "
+              f"{offline['rows']['sitan']['rmse_m']:.1f} m); after the rejoin {rest.size} fixes, error first "
+              f"{rest[0]:.0f} m, rms {np.sqrt(np.mean(rest ** 2)):.0f} m")
+    assert "event=joined_mid_run" in log and "event=restored" not in log
+    # re-initialized around the INS solution at its first sample on the run's grid: exactly the fix of a fresh
+    # sitan reset on that epoch (a new sampler's first sample), offline
+    exp = load_experiment(PRESET, matchers=MATCHERS, overrides={"trajectory": {"duration_h": 1.5}})
+    world = build_world(exp.runs[0].scenario, SEED)
+    sampler = matching_sampler_for(world.config, world.maps)
+    k = hi + 1
+    epoch = next(e for e in world.raw_epochs() if abs(e.t - k * sampler.match_interval_s) < 1e-6)
+    case = next(c for c in exp.runs[0].cases if c.label == "sitan")
+    fresh = make_matcher(case.name, world.maps, matcher_rng(SEED, "sitan"), case.options).reset(sampler.push(epoch))
+    np.testing.assert_array_equal(tracks["sitan"][k], fresh.position)
 
 
 def test_join_offset_puts_a_late_matcher_on_the_runs_sample_grid():

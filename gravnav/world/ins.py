@@ -277,6 +277,16 @@ class InsErrorModel:
         self._Qc = self._build_Qc()
         self._discretize_nav = lru_cache(maxsize=64)(self._discretize_nav_uncached)
 
+    def __getstate__(self) -> dict:
+        """Picklable state (checkpoints): the discretization cache is left out and rebuilt on load."""
+        state = dict(self.__dict__)
+        del state["_discretize_nav"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._discretize_nav = lru_cache(maxsize=64)(self._discretize_nav_uncached)
+
     # ------------------------------------------------------------------ model
     @property
     def schuler_period_s(self) -> float:

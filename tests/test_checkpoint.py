@@ -1,0 +1,117 @@
+"""Checkpoints of a running matcher (gravnav.checkpoint) and the matcher service's input watch.
+
+A matcher written to a checkpoint mid-run and loaded again goes on exactly as the
+one that never stopped; the map is referred to, not written; a checkpoint that is
+truncated, foreign or of another run is refused with one error naming why.
+"""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+
+from gravnav.checkpoint import CheckpointError, dumps_checkpoint, load_checkpoint, loads_checkpoint, save_checkpoint
+from gravnav.experiment.plan import load_experiment
+from gravnav.matchers.registry import make_matcher
+from gravnav.scenario.world import build_world, matcher_rng, matching_sampler_for
+from gravnav.world.ins import InsErrorModel, InsGrade
+from services.matcher import EpochPairer, InputWatch, RunState
+
+MATCHERS = ["ins", "tercom", "iccp", "sitan", "pf", "pc-mapf-gm", "mpf"]
+
+
+@pytest.fixture(scope="module")
+def strong():
+    exp = load_experiment("strong", matchers=MATCHERS, overrides={"trajectory": {"duration_h": 1.2}})
+    world = build_world(exp.runs[0].scenario, 5)
+    return exp, world, list(world.raw_epochs())
+
+
+@pytest.mark.parametrize("label", MATCHERS)
+def test_a_restored_matcher_and_sampler_go_on_bit_for_bit(strong, label):
+    exp, world, epochs = strong
+    case = next(c for c in exp.runs[0].cases if c.label == label)
+
+    def fresh() -> RunState:
+        return RunState(matcher=make_matcher(case.name, world.maps, matcher_rng(5, label), case.options),
+                        sampler=matching_sampler_for(world.config, world.maps), pairer=EpochPairer())
+
+    def feed(state: RunState, part) -> list:
+        out = []
+        for e in part:
+            s = state.sampler.push(e)
+            if s is not None:
+                out.append(state.matcher.reset(s) if s.k == 0 else state.matcher.step(s))
+        return out
+
+    cut = len(epochs) // 2
+    straight = fresh()
+    reference = feed(straight, epochs)
+    first = fresh()
+    before = feed(first, epochs[:cut])
+    data = dumps_checkpoint({"run_id": "r", "state": first}, world.maps)
+    restored = loads_checkpoint(data, world.maps)["state"]
+    after = feed(restored, epochs[cut:])
+    assert len(before) + len(after) == len(reference)
+    for a, b in zip(before + after, reference):
+        assert a.k == b.k
+        np.testing.assert_array_equal(a.position, b.position)
+        np.testing.assert_array_equal(a.covariance, b.covariance)
+    # the map is the caller's object, not a copy from the file, and it is not in the file
+    assert getattr(restored.matcher, "maps", world.maps) is world.maps
+    map_bytes = sum(g.values.nbytes for g in (*world.maps.scales, *world.maps.suitability))
+    plain = len(pickle.dumps({"run_id": "r", "state": first}, protocol=pickle.HIGHEST_PROTOCOL))
+    assert plain - len(data) > 0.95 * map_bytes, (plain, len(data), map_bytes)
+
+
+def test_save_is_atomic_and_load_checks_what_it_is_told(tmp_path, strong):
+    _, world, _ = strong
+    path = tmp_path / "ck" / "run-pf.ckpt"
+    n1 = save_checkpoint(path, {"run_id": "run", "label": "pf", "state": {"k": 1}}, world.maps)
+    n2 = save_checkpoint(path, {"run_id": "run", "label": "pf", "state": {"k": 2}}, world.maps)
+    assert n1 > 0 and n2 == path.stat().st_size
+    assert sorted(p.name for p in path.parent.iterdir()) == ["run-pf.ckpt"]  # no temporary file left
+    assert load_checkpoint(path, world.maps, run_id="run", label="pf")["state"] == {"k": 2}
+    with pytest.raises(CheckpointError, match="run_id is 'run', expected 'other'"):
+        load_checkpoint(path, world.maps, run_id="other")
+    with pytest.raises(FileNotFoundError):
+        load_checkpoint(tmp_path / "absent.ckpt", world.maps)
+
+
+@pytest.mark.parametrize("damage", ["truncated", "garbage", "foreign pickle", "empty"])
+def test_a_damaged_or_foreign_checkpoint_is_refused(tmp_path, strong, damage):
+    _, world, _ = strong
+    good = dumps_checkpoint({"run_id": "run", "state": list(range(1000))}, world.maps)
+    data = {"truncated": good[: len(good) // 2], "garbage": b"\x00\xffnot a pickle" * 10,
+            "foreign pickle": pickle.dumps({"format": "something/else"}), "empty": b""}[damage]
+    path = tmp_path / "bad.ckpt"
+    path.write_bytes(data)
+    with pytest.raises(CheckpointError):
+        load_checkpoint(path, world.maps)
+
+
+def test_the_ins_model_pickles_without_its_cache_and_discretizes_the_same():
+    model = InsErrorModel(InsGrade(), 30.0)
+    Phi, Q = model.discretize(0.4, 60.0)
+    again = pickle.loads(pickle.dumps(model))
+    Phi2, Q2 = again.discretize(0.4, 60.0)
+    np.testing.assert_array_equal(Phi, Phi2)
+    np.testing.assert_array_equal(Q, Q2)
+
+
+def test_input_watch_reports_silence_once_and_its_length_on_resumption():
+    w = InputWatch(5.0)
+    assert w.check(100.0) is None  # nothing seen yet: waiting for the stream is not staleness
+    w.seen(100.0)
+    assert w.check(104.9) is None
+    assert w.check(105.5) == pytest.approx(5.5)
+    assert w.check(107.0) is None  # reported once per silence
+    assert w.seen(117.0) == pytest.approx(17.0)
+    assert (w.events, w.stale_s) == (1, pytest.approx(17.0))
+    assert w.seen(118.0) is None
+    w.ended = True  # after end_of_stream silence is expected
+    assert w.check(200.0) is None
+    with pytest.raises(ValueError, match="stale_after_s"):
+        InputWatch(0.0)
