@@ -339,17 +339,19 @@ def _outage_checks(label: str, events: dict, results: dict, tracks, offline) -> 
     return lo, hi
 
 
-def _after(label: str, hi: int, tracks) -> np.ndarray:
-    return np.hypot(*(tracks[label][hi + 1:] - tracks["truth"][hi + 1:]).T)
+def _killed(label: str, faulty_bench) -> tuple:
+    """``(results, tracks, ev, row, (lo, hi), errors after the rejoin, restarted log text)`` of a killed matcher."""
+    events, results, tracks, offline = faulty_bench
+    lo, hi = _outage_checks(label, events, results, tracks, offline)
+    rest = np.hypot(*(tracks[label][hi + 1:] - tracks["truth"][hi + 1:]).T)
+    log = (events["out"] / "logs" / f"matcher-{label}-restarted.log").read_text()
+    return results, tracks, events[label], results["matchers"][label], (lo, hi), rest, log
 
 
 @pytest.mark.slow
 def test_a_killed_matcher_goes_on_from_its_checkpoint(faulty_bench, capsys):
-    events, results, tracks, offline = faulty_bench
-    ev, row = events["pf"], results["matchers"]["pf"]
-    lo, hi = _outage_checks("pf", events, results, tracks, offline)
-    rest = _after("pf", hi, tracks)
-    log = (events["out"] / "logs" / "matcher-pf-restarted.log").read_text()
+    results, tracks, ev, row, (lo, hi), rest, log = _killed("pf", faulty_bench)
+    events, offline = faulty_bench[0], faulty_bench[3]
     restored = [line for line in log.splitlines() if "event=restored" in line]
     with capsys.disabled():
         print(f"\nmatcher pf SIGKILL after fix k={ev['last_k_before']} (exit {ev['killed_rc']}), restarted from its "
@@ -369,11 +371,8 @@ def test_a_killed_matcher_goes_on_from_its_checkpoint(faulty_bench, capsys):
 
 @pytest.mark.slow
 def test_a_killed_matcher_without_checkpoint_rejoins_around_the_ins(faulty_bench, capsys):
-    events, results, tracks, offline = faulty_bench
-    ev, row = events["sitan"], results["matchers"]["sitan"]
-    lo, hi = _outage_checks("sitan", events, results, tracks, offline)
-    rest = _after("sitan", hi, tracks)
-    log = (events["out"] / "logs" / "matcher-sitan-restarted.log").read_text()
+    results, tracks, ev, row, (lo, hi), rest, log = _killed("sitan", faulty_bench)
+    offline = faulty_bench[3]
     with capsys.disabled():
         print(f"\nmatcher sitan SIGKILL after fix k={ev['last_k_before']} (exit {ev['killed_rc']}), restarted without "
               f"a checkpoint: first fix k={ev['first_k_after']}, {ev['rejoin_s']:.2f} s after the kill; outage "
