@@ -206,6 +206,11 @@ def cmd_bench(args) -> int:
         plan = simulated_plan(preset, out=out, **common)
     args.preset = preset
     plan.foxglove = bool(args.foxglove)
+    if args.zenoh_configs is not None:
+        folder = Path(args.zenoh_configs)
+        if not folder.is_dir():
+            raise SystemExit(f"gravnav bench: --zenoh-configs: {folder} is not a folder")
+        plan.zenoh_configs = folder
     print(f"gravnav bench: run {plan.run_id}, '{args.preset}' seed {args.seed}, matchers "
           f"{', '.join(plan.labels + list(plan.external))} -> {out}", flush=True)
     results = Bench(plan, live=LiveTable(expected_samples(plan))).run()
@@ -348,6 +353,9 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--foxglove", action="store_true",
                     help="also record Foxglove views (LocationFix / PosesInFrame of truth, INS and fixes; the map as a Grid)")
     be.add_argument("--run-id", help="run id (default: a new timestamped id); give it to matchers on other hosts")
+    be.add_argument("--zenoh-configs", metavar="DIR",
+                    help="folder of zenoh json5 files per child (NAME.json5, e.g. matcher-tercom.json5, else SERVICE.json5, "
+                         "else client.json5; launcher.json5 for the launcher): per-service credentials for an ACL router")
     be.add_argument("--remote", metavar="LABELS",
                     help="comma-separated labels of matchers started on other hosts (`gravnav serve matcher --run RUN ...`): "
                          "waited for and evaluated, not started here; `--matchers ''` starts no local matcher")

@@ -168,6 +168,14 @@ class BenchPlan:
     checkpoints : bool
         Start the matchers with ``--checkpoint-dir <out>/checkpoints``: a matcher
         restarted after a crash goes on from its last checkpoint (default True).
+    zenoh_configs : Path or None
+        A folder of zenoh json5 files, one per child (e.g. credentials of an ACL
+        router, ``deploy/security/``): child ``NAME`` (``map``, ``simulator``,
+        ``matcher-tercom``, ...) is started with ``--config NAME.json5``, else
+        ``<service>.json5`` (``matcher.json5``), else ``client.json5`` (not for the
+        router: ``router.json5`` only), when the file exists; the launcher's own session uses ``launcher.json5`` (else
+        ``client.json5``). The bench's ``--mode``/``--connect``/``--listen`` still
+        override what the files say.
     """
 
     run_id: str
@@ -186,6 +194,18 @@ class BenchPlan:
     on_started: object = None  # optional callable(bench) run right after `start` is sent (fault-injection tests)
     foxglove: bool = False
     checkpoints: bool = True
+    zenoh_configs: Path | None = None
+
+    def zenoh_config_file(self, child: str, service: str | None = None) -> Path | None:
+        """The file of :attr:`zenoh_configs` for ``child`` (then ``service``, then ``client``), or None."""
+        if self.zenoh_configs is None:
+            return None
+        stems = (child, service or child) + (() if (service or child) == "router" else ("client",))
+        for stem in dict.fromkeys(stems):
+            path = Path(self.zenoh_configs) / f"{stem}.json5"
+            if path.is_file():
+                return path
+        return None
 
 
 class Bench:
@@ -211,6 +231,9 @@ class Bench:
     def spawn(self, name: str, service: str, argv: list[str]) -> Child:
         logs = self.plan.out / "logs"
         logs.mkdir(parents=True, exist_ok=True)
+        conf = self.plan.zenoh_config_file(name, service)
+        if conf is not None and argv[:2] == [sys.executable, "-m"] and "--config" not in argv:
+            argv = [*argv, "--config", str(conf)]
         argv = [*self.plan.wrap.get(name, []), *argv]
         child = Child(name, service, argv, logs / f"{name}.log")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -319,7 +342,7 @@ class Bench:
         shutdown_sent = False
         try:
             self.start()
-            conf = zenoh_config("client", connect=[self.endpoint])
+            conf = zenoh_config("client", connect=[self.endpoint], config_file=p.zenoh_config_file("launcher"))
             with ServiceRuntime("launcher", config=conf, run_id=p.run_id, logger=_log) as rt:
                 ready_s = self.wait_ready(rt, timeout_s=120.0)
                 rt.subscribe(keys.metrics(p.run_id), self._on_metrics, expected=Metrics)

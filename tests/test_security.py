@@ -279,38 +279,73 @@ def test_router_and_peer_listen_only_on_loopback(tmp_path):
             fh.close()
 
 
+def test_tls_and_the_acl_together_in_one_router(tmp_path, test_certs):
+    """The ACL router file with the mutual-TLS link block added: a certificate *and* a password are needed, and
+    the ACL still keeps truth from a matcher."""
+    port = free_port()
+    rconf = zenoh.Config.from_file(str(substituted(SECURITY / "router-acl.json5", tmp_path / "router-acl.json5",
+                                                   LISTEN=f"tls/127.0.0.1:{port}", DICTIONARY=str(USERS))))
+    rconf.insert_json5("transport/link/tls", json.dumps({
+        "root_ca_certificate": str(test_certs / "ca.pem"), "listen_private_key": str(test_certs / "router-key.pem"),
+        "listen_certificate": str(test_certs / "router.pem"), "enable_mtls": True, "verify_name_on_connect": True}))
+    client_tls = {"root_ca_certificate": str(test_certs / "ca.pem"),
+                  "connect_private_key": str(test_certs / "client-key.pem"),
+                  "connect_certificate": str(test_certs / "client.pem"), "enable_mtls": True,
+                  "verify_name_on_connect": True}
+
+    def tls_client(user: str | None, password: str | None, *, cert: bool = True) -> zenoh.Config:
+        conf = client_config(f"tls/localhost:{port}", user, password, timeout_ms=None)
+        tls = client_tls if cert else {"root_ca_certificate": client_tls["root_ca_certificate"]}
+        conf.insert_json5("transport/link/tls", json.dumps(tls))
+        return conf
+
+    pw = passwords()
+    got: Counter = Counter()
+    with zenoh.open(rconf):
+        with zenoh.open(tls_client("simulator", pw["simulator"])) as sim, \
+                zenoh.open(tls_client("evaluator", pw["evaluator"])) as ev, \
+                zenoh.open(tls_client("matcher-tercom", pw["matcher-tercom"])) as mat:
+            ev.declare_subscriber(keys.truth(RUN), lambda smp: got.update(["evaluator truth"]))
+            mat.declare_subscriber(keys.truth(RUN), lambda smp: got.update(["matcher truth"]))
+            mat.declare_subscriber(keys.sensor_ins(RUN), lambda smp: got.update(["matcher ins"]))
+            time.sleep(0.3)
+            for _ in range(10):
+                sim.put(keys.truth(RUN), b"truth")
+                sim.put(keys.sensor_ins(RUN), b"ins")
+            assert wait_until(lambda: got["evaluator truth"] == 10 and got["matcher ins"] == 10, 5.0), got
+            time.sleep(0.3)
+        refused = []
+        for what, conf in (("right password, no client certificate", tls_client("matcher-tercom", pw["matcher-tercom"], cert=False)),
+                           ("certificate, wrong password", tls_client("matcher-tercom", "wrong-password")),
+                           ("certificate, no user", tls_client(None, None))):
+            with pytest.raises(zenoh.ZError):
+                zenoh.open(conf).close()
+            refused.append(what)
+    print(f"\nTLS + ACL: {dict(got)}; refused: {refused}")
+    assert got["matcher truth"] == 0
+
+
 # ------------------------------------------------------------------ the bench through the ACL router
-# Prefix that runs a bench child with ``--config FILE`` appended (BenchPlan.wrap).
-_WITH_CONFIG = "import os, sys; os.execv(sys.argv[2], sys.argv[2:] + ['--config', sys.argv[1]])"
-
-
 @pytest.mark.slow  # a whole (short) bench: ~15 s of the file's ~25 s
-def test_bench_runs_through_the_acl_router_with_per_service_users(tmp_path, monkeypatch):
-    """The bench with the ACL router: each child authenticates as its own user.
+def test_bench_runs_through_the_acl_router_with_per_service_users(tmp_path):
+    """The bench with the ACL router: each child, and the launcher, authenticates as its own user.
 
-    Children get ``--config client-<user>.json5`` through ``BenchPlan.wrap``; the
-    launcher's own session is given the ``launcher`` credentials by patching the
-    config function it uses (the launcher has no per-service config option yet).
+    The credentials come as one filled copy of ``client-acl.json5`` per child in a folder
+    (``BenchPlan.zenoh_configs``, ``gravnav bench --zenoh-configs DIR``).
     """
-    from services import common, launcher
     from services.launcher import Bench, simulated_plan
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     rconf = substituted(SECURITY / "router-acl.json5", tmp_path / "router-acl.json5", LISTEN=endpoint, DICTIONARY=str(USERS))
     pw = passwords()
-
-    def client_file(user: str) -> Path:
-        return substituted(SECURITY / "client-acl.json5", tmp_path / f"client-{user}.json5",
-                           CONNECT=endpoint, USER=user, PASSWORD=pw[user])
-
+    configs = tmp_path / "zenoh-configs"
+    configs.mkdir()
+    for user in ("map", "simulator", "evaluator", "recorder", "matcher-ins", "matcher-tercom", "launcher"):
+        substituted(SECURITY / "client-acl.json5", configs / f"{user}.json5", CONNECT=endpoint, USER=user,
+                    PASSWORD=pw[user])
     plan = simulated_plan("strong", out=tmp_path / "run", overrides=["trajectory.duration_h=1.2"], matchers=["ins", "tercom"],
                           router=endpoint, timeout_s=120)
-    users = {"map": "map", "simulator": "simulator", "evaluator": "evaluator", "recorder": "recorder",
-             "matcher-ins": "matcher-ins", "matcher-tercom": "matcher-tercom"}
-    plan.wrap = {child: [sys.executable, "-c", _WITH_CONFIG, str(client_file(user))] for child, user in users.items()}
-    launcher_conf = client_file("launcher")
-    # The launcher's own session authenticates as "launcher".
-    monkeypatch.setattr(launcher, "zenoh_config", lambda mode, connect=(), *a, **k: common.zenoh_config(mode, connect, config_file=launcher_conf))
+    plan.zenoh_configs = configs
 
     spied: Counter = Counter()
     log = open(tmp_path / "router.log", "wb")
@@ -345,3 +380,27 @@ def test_bench_runs_through_the_acl_router_with_per_service_users(tmp_path, monk
         assert published > 0 and received == published, (label, published, received)
     assert spied["ins"] == epochs, spied  # the spy is a working matcher session ...
     assert spied["truth"] == 0, "a matcher user received truth"  # ... that never gets truth
+
+
+def test_per_child_zenoh_config_files_are_found_by_child_then_service_then_client(tmp_path):
+    from services.launcher import BenchPlan
+
+    for stem in ("matcher-tercom", "matcher", "client"):
+        (tmp_path / f"{stem}.json5").write_text("{}")
+    plan = BenchPlan(run_id="r", out=tmp_path / "out", source=["services.simulator"], map_args=[], labels=[],
+                     zenoh_configs=tmp_path)
+    assert plan.zenoh_config_file("matcher-tercom", "matcher").name == "matcher-tercom.json5"
+    assert plan.zenoh_config_file("matcher-ins", "matcher").name == "matcher.json5"
+    assert plan.zenoh_config_file("map", "map").name == "client.json5"
+    assert plan.zenoh_config_file("launcher").name == "client.json5"
+    assert plan.zenoh_config_file("router", "router") is None  # never a client file for the router
+    (tmp_path / "router.json5").write_text("{}")
+    assert plan.zenoh_config_file("router", "router").name == "router.json5"
+    assert BenchPlan(run_id="r", out=tmp_path, source=[], map_args=[], labels=[]).zenoh_config_file("map") is None
+
+
+def test_bench_refuses_a_zenoh_configs_path_that_is_not_a_folder(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "bench", "--zenoh-configs", str(tmp_path / "nope"),
+                           "--out", str(tmp_path / "run")], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert proc.returncode != 0
+    assert "--zenoh-configs" in proc.stderr and "is not a folder" in proc.stderr and "Traceback" not in proc.stderr
