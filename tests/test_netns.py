@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import textwrap
@@ -54,6 +55,13 @@ def two_hosts():
         yield ns_a, ns_b
     finally:
         for ns in (ns_a, ns_b):
+            # a bench that timed out leaves its children (own sessions) running in the namespace: stop them first
+            pids = _ip("netns", "pids", ns, check=False).stdout.split()
+            for pid in pids:
+                try:
+                    os.kill(int(pid), signal.SIGKILL)
+                except (ProcessLookupError, ValueError):
+                    pass
             _ip("netns", "del", ns, check=False)
 
 
