@@ -17,6 +17,11 @@ its fixes (or ``--finish-timeout`` passes after ``end_of_stream``), it writes in
 
 and publishes a ``done`` status naming the results file.
 
+It also follows each matcher's liveliness token (:class:`MatcherPresence`): a
+matcher whose session goes (killed, or dropped by the router after a link cut) is
+logged as ``event=matcher_lost`` and, when it is back, ``event=matcher_back`` with
+how long it was away; ``bus.matchers.<label>.presence_lost`` lists those windows.
+
 Command line::
 
     python -m services.evaluator --run RUN --out runs/bench --mode client --connect tcp/127.0.0.1:7447
@@ -33,10 +38,62 @@ import time
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from messages import keys
 from messages.types import Control, Fix, Metrics, RunInfo, ServiceStatus, Truth
 from services.common import ServiceRuntime, add_zenoh_args, log_event, setup_logging, zenoh_config_from_args
+
+
+class MatcherPresence:
+    """Whether each expected matcher is on the bus, from its zenoh liveliness token.
+
+    A matcher's token (``gravnav/alive/matcher/<label>-<pid>-<hex>``) goes when its
+    session does: the process died, or the router dropped it (a link cut longer than
+    the lease or than a blocked publisher's wait). It comes back when a restarted
+    process announces itself or the session reconnects. Each absence is a window
+    ``{"lost_at_s", "down_s"}`` [s, wall clock since the evaluator started; ``down_s``
+    None while still absent]. Absences after the matcher's ``done`` status are the
+    end of the run, not losses (call :meth:`finished`).
+    """
+
+    def __init__(self, labels, *, clock=time.monotonic):
+        self.clock = clock
+        self.t0 = clock()
+        self.lock = threading.Lock()
+        self.instances: dict[str, set[str]] = {label: set() for label in labels}
+        self.windows: dict[str, list[dict]] = {label: [] for label in labels}
+        self.done: set[str] = set()
+
+    def finished(self, label: str) -> None:
+        with self.lock:
+            self.done.add(label)
+
+    def on_token(self, key: str, present: bool) -> tuple[str, dict] | None:
+        """Record a token put (``present``) or delete; return ``(label, window)`` when an absence opens or closes."""
+        try:
+            service, instance = keys.parse_alive(key)
+        except ValueError:
+            return None
+        label = instance.rsplit("-", 2)[0]
+        with self.lock:
+            if service != "matcher" or label not in self.instances or label in self.done:
+                return None
+            now = round(self.clock() - self.t0, 3)
+            alive = self.instances[label]
+            windows = self.windows[label]
+            if present:
+                was_absent = not alive and windows and windows[-1]["down_s"] is None
+                alive.add(instance)
+                if was_absent:
+                    windows[-1]["down_s"] = round(now - windows[-1]["lost_at_s"], 3)
+                    return label, windows[-1]
+            elif instance in alive:
+                alive.discard(instance)
+                if not alive:
+                    windows.append({"lost_at_s": now, "down_s": None})
+                    return label, windows[-1]
+        return None
 
 
 class FixBook:
@@ -161,7 +218,8 @@ def outages(fixes: list[Fix], t_samples) -> list[dict]:
     return out
 
 
-def bus_section(rt: ServiceRuntime, book: FixBook, labels: list[str], wall_s: float, t_samples=()) -> dict:
+def bus_section(rt: ServiceRuntime, book: FixBook, labels: list[str], wall_s: float, t_samples=(),
+                presence: MatcherPresence | None = None) -> dict:
     """Message counts, gaps and latency of the run as this evaluator saw them."""
     streams = []
     for (kind, publisher), st in sorted(rt.tracker.streams().items()):
@@ -179,6 +237,8 @@ def bus_section(rt: ServiceRuntime, book: FixBook, labels: list[str], wall_s: fl
                               "sensor_gaps_seen_by_matcher": int(status.gaps) if status else None,
                               "dropped_malformed_by_matcher": int(status.dropped_malformed) if status else None,
                               "outages": outages(fixes, t_samples),
+                              # absences of its liveliness token (process gone, session dropped) [s, wall clock]
+                              "presence_lost": list(presence.windows.get(label, [])) if presence is not None else [],
                               # what the matcher itself saw: epochs lost, samples bridged, stale input by its own timeout
                               **{key: status.detail[key] for key in ("epochs_missing", "samples_skipped",
                                                                       "input_stale_events", "input_stale_s")
@@ -297,6 +357,18 @@ def main(argv: list[str] | None = None) -> int:
             if msg.service == "matcher" and msg.state in ("done", "error") and label:
                 with book.lock:
                     book.done[label] = msg
+                presence.finished(label)
+
+        presence = MatcherPresence(labels)
+
+        def on_token(sample) -> None:
+            change = presence.on_token(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            if change is not None:
+                label, window = change
+                if window["down_s"] is None:
+                    log_event(log, "matcher_lost", logging.WARNING, matcher=label, at_s=window["lost_at_s"])
+                else:
+                    log_event(log, "matcher_back", matcher=label, down_s=window["down_s"])
 
         def on_control(msg: Control) -> None:
             if msg.command == "end_of_stream":
@@ -308,6 +380,7 @@ def main(argv: list[str] | None = None) -> int:
         rt.subscribe(keys.fix_all(args.run), on_fix, expected=Fix)
         rt.subscribe(keys.status(args.run, "matcher"), on_status, expected=ServiceStatus)
         rt.subscribe(keys.control(args.run), on_control, expected=Control)
+        token_sub = rt.session.liveliness().declare_subscriber(keys.alive_all(), on_token, history=True)
         rt.announce()
         t_start = time.monotonic()
         log_event(log, "ready", run=args.run, matchers=",".join(labels), samples=len(samples))
@@ -333,7 +406,8 @@ def main(argv: list[str] | None = None) -> int:
             log_event(log, "stopped_before_complete", logging.WARNING)
             return 0
         publish_pending()
-        bus = bus_section(rt, book, labels, time.monotonic() - t_start, [s.t for s in samples])
+        bus = bus_section(rt, book, labels, time.monotonic() - t_start, [s.t for s in samples], presence)
+        token_sub.undeclare()
         results = write_run(out, info, world, samples, book, labels, bus)
         status_pub.put(rt.status_message("done", {"results": str(out / "results.json"),
                                                   "matchers": len(results["matchers"])}))

@@ -179,6 +179,14 @@ class EpochPairer:
         self._grav[msg.t_ns] = msg
         return self._release(msg.t_ns) if msg.t_ns in self._ins else []
 
+    def drop_pending(self) -> int:
+        """Forget the half pairs waiting for their partner (after a restore: the partners went to the process
+        that wrote the checkpoint); return how many."""
+        n = len(self._ins) + len(self._grav)
+        self._ins.clear()
+        self._grav.clear()
+        return n
+
     def flush(self) -> list:
         """Release every pending INS epoch (gravity missing), oldest first."""
         out = [(self._ins.pop(t), self._grav.pop(t, None)) for t in sorted(self._ins)]
@@ -333,8 +341,10 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 saved = load_checkpoint(ckpt, maps, run_id=args.run, label=label, name=name, options=options)
                 state = saved["state"]
+                dropped = state.pairer.drop_pending()
                 log_event(log, "restored", matcher=label, checkpoint=str(ckpt), k=state.last_k, epochs=state.epochs,
-                          fixes=state.n_fixes, age_s=round(time.time() - saved["written_unix_s"], 3))
+                          fixes=state.n_fixes, age_s=round(time.time() - saved["written_unix_s"], 3),
+                          half_pairs_dropped=dropped)
             except CheckpointError as exc:
                 log_event(log, "checkpoint_unusable", logging.WARNING, checkpoint=str(ckpt), error=str(exc))
         fix_pub = rt.publisher(keys.fix(args.run, label))

@@ -336,7 +336,15 @@ def _outage_checks(label: str, events: dict, results: dict, tracks, offline) -> 
     assert results["matchers"][label]["fixes"] == len(tracks[label]) - missing.size
     reported = results["bus"]["matchers"][label]["outages"]
     assert [(o["k_first"], o["k_last"]) for o in reported] == [(lo, hi)], reported
+    # the evaluator saw the process go and come back by its liveliness token
+    absent = results["bus"]["matchers"][label]["presence_lost"]
+    assert len(absent) == 1 and absent[0]["down_s"] is not None and 0.0 < absent[0]["down_s"] < ev["rejoin_s"] + 1.0, absent
     return lo, hi
+
+
+def _log_field(line: str, name: str) -> str:
+    """The value of ``name=value`` in a key=value log line."""
+    return next(part.split("=", 1)[1] for part in line.split() if part.startswith(name + "="))
 
 
 def _killed(label: str, faulty_bench) -> tuple:
@@ -356,16 +364,33 @@ def test_a_killed_matcher_goes_on_from_its_checkpoint(faulty_bench, capsys):
     with capsys.disabled():
         print(f"\nmatcher pf SIGKILL after fix k={ev['last_k_before']} (exit {ev['killed_rc']}), restarted from its "
               f"checkpoint ({restored[0].split('event=restored ')[1] if restored else 'none'}): first fix k="
-              f"{ev['first_k_after']}, {ev['rejoin_s']:.2f} s after the kill; outage k={lo}..{hi} ({hi - lo + 1} "
+              f"{ev['first_k_after']}, {ev['rejoin_s']:.2f} s after the kill (token away "
+              f"{results['bus']['matchers']['pf']['presence_lost'][0]['down_s']:.2f} s); outage k={lo}..{hi} ({hi - lo + 1} "
               f"missing of 91); rmse {row['rmse_m']:.1f} m (offline, no outage: {offline['rows']['pf']['rmse_m']:.1f} m, "
               f"ins {results['matchers']['ins']['rmse_m']:.1f} m); after the rejoin {rest.size} fixes, rms "
               f"{np.sqrt(np.mean(rest ** 2)):.0f} m")
     assert ev["checkpoint_existed"] and restored, "the restarted pf did not go on from its checkpoint"
     assert "event=joined_mid_run" not in log
-    # it kept what it had learned: its 60-sample window completes and it matches (re-initialized, it would coast on
-    # the INS to the end of this short run: its fixes would be the INS positions), and it beats the INS
-    assert np.max(np.hypot(*(tracks["pf"][hi + 1:] - tracks["ins"][hi + 1:]).T)) > 50.0
-    assert row["rmse_m"] < results["matchers"]["ins"]["rmse_m"]
+    # It went on from the checkpoint's state, exactly: offline, the same pf fed the epochs the checkpoint had seen,
+    # then (the gap) the epochs from the one that ended the gap on, gives the restarted process's fixes bit for bit.
+    epochs_at_checkpoint = int(_log_field(restored[0], "epochs"))
+    gap = [line for line in log.splitlines() if "event=stream_gap" in line]
+    assert len(gap) == 1, gap
+    t_resume = float(_log_field(gap[0], "t_s"))
+    exp = load_experiment(PRESET, matchers=MATCHERS, overrides={"trajectory": {"duration_h": 1.5}})
+    world = build_world(exp.runs[0].scenario, SEED)
+    case = next(c for c in exp.runs[0].cases if c.label == "pf")
+    matcher = make_matcher(case.name, world.maps, matcher_rng(SEED, "pf"), case.options)
+    sampler = matching_sampler_for(world.config, world.maps)
+    fixes = {}
+    for i, epoch in enumerate(world.raw_epochs()):
+        if i >= epochs_at_checkpoint and epoch.t < t_resume - 1e-6:
+            continue  # written by the killed process after its checkpoint, or lost while it was down
+        sample = sampler.push(epoch)
+        if sample is not None:
+            fixes[sample.k] = (matcher.reset(sample) if sample.k == 0 else matcher.step(sample)).position
+    assert min(k for k in fixes if k > ev["last_k_before"]) == hi + 1
+    np.testing.assert_array_equal(tracks["pf"][hi + 1:], np.array([fixes[k] for k in range(hi + 1, len(tracks["pf"]))]))
     assert not (events["out"] / "checkpoints" / f"{results['run_id']}-pf.ckpt").exists()  # removed when done
 
 

@@ -190,6 +190,11 @@ def test_a_link_cut_longer_than_the_lease_reconnects_and_the_loss_is_counted(two
     assert stale and run["cut"]["down"] < stale[0] < run["cut"]["up"] + 1.0
     assert resumed and 0.0 < recovery_s < 12.0
     assert far["input_stale_events"] >= 1 and far["input_stale_s"] > 5.0
+    # and the evaluator saw the far matcher's session go (the router dropped it) and come back
+    absent = far["presence_lost"]
+    print(f"evaluator: {FAR} token away {[w['down_s'] for w in absent]} s")
+    assert absent and all(w["down_s"] is not None for w in absent)
+    assert sum(w["down_s"] for w in absent) < run["cut"]["up"] - run["cut"]["down"] + 12.0
     # the loss is counted: sequence gaps, missing epochs, one outage window; fixes resume after it up to the end
     assert far["sensor_gaps_seen_by_matcher"] > 0 and far["epochs_missing"] > 0 and far["samples_skipped"] > 0
     assert len(outages) == 1 and outages[0][0] >= 2 and outages[0][1] < 80, outages

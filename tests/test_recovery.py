@@ -1,4 +1,5 @@
-"""Checkpoints of a running matcher (gravnav.checkpoint) and the matcher service's input watch.
+"""What a matcher needs to recover: checkpoints (gravnav.checkpoint), the matcher service's input watch, and
+the evaluator's view of who is on the bus (liveliness tokens).
 
 A matcher written to a checkpoint mid-run and loaded again goes on exactly as the
 one that never stopped; the map is referred to, not written; a checkpoint that is
@@ -115,3 +116,19 @@ def test_input_watch_reports_silence_once_and_its_length_on_resumption():
     assert w.check(200.0) is None
     with pytest.raises(ValueError, match="stale_after_s"):
         InputWatch(0.0)
+
+
+def test_matcher_presence_opens_and_closes_absence_windows_from_liveliness_tokens():
+    from services.evaluator import MatcherPresence
+
+    clock = iter([0.0, 1.0, 5.0, 6.5, 7.0, 9.0, 20.0, 30.0]).__next__
+    p = MatcherPresence(["pf", "ins"], clock=clock)  # t0 = 0
+    assert p.on_token("gravnav/alive/matcher/pf-100-aaaaaaaa", True) is None  # 1.0: present, nothing opened
+    assert p.on_token("gravnav/alive/matcher/pf-100-aaaaaaaa", False) == ("pf", {"lost_at_s": 5.0, "down_s": None})
+    assert p.on_token("gravnav/alive/matcher/pf-200-bbbbbbbb", True) == ("pf", {"lost_at_s": 5.0, "down_s": 1.5})
+    assert p.on_token("gravnav/alive/evaluator/evaluator-1-cccccccc", False) is None  # not a matcher
+    assert p.on_token("gravnav/alive/matcher/other-1-dddddddd", True) is None  # not one of this run's labels
+    assert p.on_token("not/a/token", True) is None
+    p.finished("pf")
+    assert p.on_token("gravnav/alive/matcher/pf-200-bbbbbbbb", False) is None  # gone after done: the end of the run
+    assert p.windows == {"pf": [{"lost_at_s": 5.0, "down_s": 1.5}], "ins": []}
