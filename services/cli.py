@@ -206,6 +206,7 @@ def cmd_bench(args) -> int:
         plan = simulated_plan(preset, out=out, **common)
     args.preset = preset
     plan.foxglove = bool(args.foxglove)
+    plan.checkpoints = not args.no_checkpoints
     if args.zenoh_configs is not None:
         folder = Path(args.zenoh_configs)
         if not folder.is_dir():
@@ -353,6 +354,9 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--foxglove", action="store_true",
                     help="also record Foxglove views (LocationFix / PosesInFrame of truth, INS and fixes; the map as a Grid)")
     be.add_argument("--run-id", help="run id (default: a new timestamped id); give it to matchers on other hosts")
+    be.add_argument("--no-checkpoints", action="store_true",
+                    help="start the matchers without --checkpoint-dir (by default they checkpoint into RUN/checkpoints "
+                         "and a restarted matcher goes on from its checkpoint)")
     be.add_argument("--zenoh-configs", metavar="DIR",
                     help="folder of zenoh json5 files per child (NAME.json5, e.g. matcher-tercom.json5, else SERVICE.json5, "
                          "else client.json5; launcher.json5 for the launcher): per-service credentials for an ACL router")
