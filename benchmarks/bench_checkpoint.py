@@ -2,9 +2,10 @@
 
 Each matcher runs the first half of a ``paper-sim`` mission; then its state (the
 matcher and the streaming sampler, as the matcher service writes it) is written
-``--repeats`` times to a temporary folder and read back. The matcher service writes
-at most one checkpoint every ``--checkpoint-every`` seconds (2 s by default), so the
-write time over that interval is the share of a matcher's time spent on them.
+``--repeats`` times to a temporary folder and read back (pickling plus the write
+into the page cache, no fsync, as the service does). The matcher service pickles at
+most one checkpoint every ``--checkpoint-every`` seconds (2 s by default) on its main
+thread and leaves the disk write to a thread of its own.
 
 Run: ``python -m benchmarks.bench_checkpoint [--json OUT] [--repeats N]``. Medians;
 compare figures as ratios, the machine is shared.

@@ -16,7 +16,8 @@ place. Anything the matcher derived from the map (e.g. stacked interpolation
 tables) is written as it is.
 
 A checkpoint is written to a temporary file and renamed over the old one, so a
-crash while writing leaves the previous checkpoint whole.
+crash while writing leaves the previous checkpoint whole (a process crash: the
+page cache survives it; ``fsync=True`` also covers the machine going down).
 
 Security: a checkpoint is a pickle. Load only the files your own service wrote
 (the bench writes them inside its run folder).
@@ -103,18 +104,28 @@ def loads_checkpoint(data: bytes, maps) -> dict[str, Any]:
     return state
 
 
-def save_checkpoint(path: str | os.PathLike, state: dict[str, Any], maps) -> int:
-    """Write ``state`` to ``path`` atomically (temporary file, then rename); return its size [bytes]."""
+def write_atomically(path: str | os.PathLike, data: bytes, *, fsync: bool = False) -> int:
+    """Write ``data`` to ``path`` through a temporary file and a rename; return its size [bytes].
+
+    A reader (or a process restarted after a crash) sees the old file or the new one,
+    never half of one. ``fsync`` also forces the bytes to the disk first, which only
+    matters if the machine itself may go down, and can take seconds on a busy disk.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    data = dumps_checkpoint(state, maps)
     tmp = path.with_name(path.name + f".tmp{os.getpid()}")
     with open(tmp, "wb") as fh:
         fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
+        if fsync:
+            fh.flush()
+            os.fsync(fh.fileno())
     os.replace(tmp, path)
     return len(data)
+
+
+def save_checkpoint(path: str | os.PathLike, state: dict[str, Any], maps, *, fsync: bool = False) -> int:
+    """Write ``state`` to ``path`` atomically (:func:`write_atomically`); return its size [bytes]."""
+    return write_atomically(path, dumps_checkpoint(state, maps), fsync=fsync)
 
 
 def load_checkpoint(path: str | os.PathLike, maps, **expect) -> dict[str, Any]:

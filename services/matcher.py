@@ -78,6 +78,62 @@ STALE_AFTER_S = 5.0
 CHECKPOINT_EVERY_S = 2.0
 
 
+class CheckpointWriter:
+    """Writes checkpoint bytes to their file on a thread of its own, newest first.
+
+    The matcher loop pickles its state (fast, and it must be consistent) and hands
+    the bytes over with :meth:`submit`; the disk write happens here, so a slow disk
+    never stalls the loop and, through back-pressure, the whole bus. Bytes not yet
+    written when newer ones arrive are replaced (only the newest checkpoint
+    matters). :meth:`close` writes what is pending and stops.
+    """
+
+    def __init__(self, path, on_error=None):
+        import threading
+
+        self.path = path
+        self.on_error = on_error
+        self.written = 0
+        self.failed = 0
+        self.max_ms = 0.0
+        self._pending: bytes | None = None
+        self._cv = threading.Condition()
+        self._closing = False
+        self._thread = threading.Thread(target=self._run, name="checkpoint-writer", daemon=True)
+        self._thread.start()
+
+    def submit(self, data: bytes) -> None:
+        with self._cv:
+            self._pending = data
+            self._cv.notify()
+
+    def _run(self) -> None:
+        from gravnav.checkpoint import write_atomically
+
+        while True:
+            with self._cv:
+                while self._pending is None and not self._closing:
+                    self._cv.wait()
+                data, self._pending = self._pending, None
+                if data is None:
+                    return
+            t0 = time.perf_counter()
+            try:
+                write_atomically(self.path, data)
+                self.written += 1
+                self.max_ms = max(self.max_ms, (time.perf_counter() - t0) * 1e3)
+            except Exception as exc:  # never the matcher's problem: counted and reported
+                self.failed += 1
+                if self.on_error is not None:
+                    self.on_error(exc)
+
+    def close(self, timeout_s: float = 30.0) -> None:
+        with self._cv:
+            self._closing = True
+            self._cv.notify()
+        self._thread.join(timeout_s)
+
+
 def checkpoint_path(directory, run_id: str, label: str):
     """``<directory>/<run_id>-<label>.ckpt``: where the matcher of ``label`` keeps its checkpoint of ``run_id``."""
     from pathlib import Path
@@ -306,7 +362,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from gravnav.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+    from gravnav.checkpoint import CheckpointError, dumps_checkpoint, load_checkpoint
     from gravnav.matchers.base import mark_coverage
     from gravnav.matchers.registry import make_matcher
     from gravnav.scenario.world import matcher_rng, matching_sampler_for
@@ -365,25 +421,32 @@ def main(argv: list[str] | None = None) -> int:
         eos_epochs: int | None = None
         last_activity = time.monotonic()
         done = False
-        checkpoints = {"written": 0, "last": time.monotonic(), "bytes": 0}
+        checkpoints = {"last": time.monotonic(), "bytes": 0, "pickle_ms_max": 0.0}
         grav_stamp = [None, None]  # publication stamp of the newest gravity sample, and when it came [ns]
         received_ns: dict[int, int] = {}  # gravity t_ns -> when the callback got it [ns]
+        writer = None
+        if ckpt is not None:
+            writer = CheckpointWriter(ckpt, on_error=lambda exc: log_event(
+                log, "checkpoint_failed", logging.ERROR, checkpoint=str(ckpt), error=repr(exc)[:300]))
 
         def write_checkpoint() -> None:
             nonlocal ckpt
             t0 = time.perf_counter()
             try:
-                size = save_checkpoint(ckpt, {"run_id": args.run, "label": label, "name": name, "options": options,
-                                              "state": state}, maps)
-            except Exception as exc:  # a checkpoint that cannot be written never costs the run: stop writing them
+                data = dumps_checkpoint({"run_id": args.run, "label": label, "name": name, "options": options,
+                                         "state": state}, maps)
+            except Exception as exc:  # a state that cannot be pickled never costs the run: stop checkpointing
                 log_event(log, "checkpoint_failed", logging.ERROR, checkpoint=str(ckpt), error=repr(exc)[:300])
+                writer.close()
                 ckpt.unlink(missing_ok=True)  # an older checkpoint would resume the wrong state
                 ckpt = None
                 return
-            checkpoints.update(written=checkpoints["written"] + 1, last=time.monotonic(), bytes=size)
-            if checkpoints["written"] == 1:
-                log_event(log, "checkpoint_written", checkpoint=str(ckpt), bytes=size,
-                          ms=round((time.perf_counter() - t0) * 1e3, 2))
+            ms = (time.perf_counter() - t0) * 1e3
+            first = checkpoints["bytes"] == 0
+            checkpoints.update(last=time.monotonic(), bytes=len(data), pickle_ms_max=max(checkpoints["pickle_ms_max"], ms))
+            writer.submit(data)  # the disk write happens on the writer's thread
+            if first:
+                log_event(log, "checkpoint_pickled", checkpoint=str(ckpt), bytes=len(data), ms=round(ms, 2))
 
         def process(pairs) -> None:
             sampler, matcher = state.sampler, state.matcher
@@ -423,12 +486,16 @@ def main(argv: list[str] | None = None) -> int:
                       "missing_gravity": pairer.missing_gravity, "orphan_gravity": pairer.orphan_gravity,
                       "stream_gaps": sampler.gaps, "epochs_missing": sampler.epochs_missing,
                       "samples_skipped": sampler.samples_skipped, "input_stale_events": watch.events,
-                      "input_stale_s": round(watch.stale_s, 3), "checkpoints": checkpoints["written"],
-                      "checkpoint_bytes": checkpoints["bytes"]}
+                      "input_stale_s": round(watch.stale_s, 3)}
+            if writer is not None:
+                writer.close()  # what is pending is written, then the file goes: the run is done, nothing to resume
+                detail.update(checkpoints=writer.written, checkpoint_bytes=checkpoints["bytes"],
+                              checkpoint_pickle_ms_max=round(checkpoints["pickle_ms_max"], 2),
+                              checkpoint_write_ms_max=round(writer.max_ms, 2))
+                if ckpt is not None:
+                    ckpt.unlink(missing_ok=True)
             status_pub.put(rt.status_message(status, detail))
             log_event(log, "stream_done", **detail, **rt.counters)
-            if ckpt is not None:
-                ckpt.unlink(missing_ok=True)  # the run is done: nothing to resume
 
         while not rt.stop_requested.is_set():
             try:

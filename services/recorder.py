@@ -62,8 +62,10 @@ from services.mcap_io import DEFAULT_CHUNK_SIZE, McapSessionWriter
 SERVICE = "recorder"
 #: Default drain time after a ``shutdown`` control [s].
 DEFAULT_GRACE_S = 0.5
-#: Default bound of the callback-to-writer queue [messages].
-DEFAULT_QUEUE_SIZE = 10_000
+#: Default bound of the callback-to-writer queue [messages]: about 20 s of the unpaced bench (~2 500 messages/s,
+#: ~1 kB each held), so a disk that stalls for seconds (writeback after heavy IO) is absorbed here instead of
+#: blocking zenoh's reader, the router and, after zenoh's 5-s BLOCK wait, closing a link.
+DEFAULT_QUEUE_SIZE = 50_000
 #: Default longest time between two flushes of the file [s].
 DEFAULT_FLUSH_INTERVAL_S = 1.0
 #: Time left to the final status to leave the session before it closes [s].

@@ -132,3 +132,23 @@ def test_matcher_presence_opens_and_closes_absence_windows_from_liveliness_token
     p.finished("pf")
     assert p.on_token("gravnav/alive/matcher/pf-200-bbbbbbbb", False) is None  # gone after done: the end of the run
     assert p.windows == {"pf": [{"lost_at_s": 5.0, "down_s": 1.5}], "ins": []}
+
+
+def test_checkpoint_writer_keeps_the_newest_bytes_and_never_raises(tmp_path):
+    from services.matcher import CheckpointWriter
+
+    path = tmp_path / "run-pf.ckpt"
+    w = CheckpointWriter(path)
+    for i in range(50):
+        w.submit(f"state {i}".encode())
+    w.close()
+    assert path.read_bytes() == b"state 49"  # older pending bytes may be skipped, the newest never
+    assert 1 <= w.written <= 50 and w.failed == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run-pf.ckpt"]
+
+    (tmp_path / "a-file").write_text("x")
+    errors = []
+    bad = CheckpointWriter(tmp_path / "a-file" / "cannot.ckpt", on_error=errors.append)  # parent is a file
+    bad.submit(b"state")
+    bad.close()
+    assert bad.failed == 1 and bad.written == 0 and len(errors) == 1
