@@ -462,7 +462,8 @@ def main(argv: list[str] | None = None) -> int:
                 sample = sampler.push(raw_epoch(ins, grav))
                 if sampler.gaps != gaps_before:
                     log_event(log, "stream_gap", logging.WARNING, t_s=round(ins.t_ns / 1e9, 3), ins_seq=ins.seq,
-                              epochs_missing=sampler.epochs_missing, samples_skipped=sampler.samples_skipped)
+                              gravity=grav is not None, epochs_missing=sampler.epochs_missing,
+                              samples_skipped=sampler.samples_skipped)
                 if grav is not None:
                     grav_stamp[:] = (grav.stamp_ns, received_ns.pop(grav.t_ns, None))
                 if sample is None:

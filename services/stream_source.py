@@ -51,6 +51,8 @@ STREAM_TYPES: dict[str, type[Message]] = {"truth": Truth, "ins": InsSolution, "g
 HEADER_FIELDS = frozenset(f.name for f in dataclasses.fields(Message))
 #: Default bound on the wait for sensor subscribers [s].
 SUBSCRIBER_TIMEOUT_S = 10.0
+#: Longest pause of the stream while this source's link to its subscribers is down [s].
+RESUME_TIMEOUT_S = 60.0
 #: Epochs between two progress log lines.
 PROGRESS_EVERY = 10_000
 
@@ -187,6 +189,7 @@ def publish_messages(
     log: logging.Logger | None = None,
     publishers: StreamPublishers | None = None,
     subscriber_timeout_s: float = SUBSCRIBER_TIMEOUT_S,
+    resume_timeout_s: float = RESUME_TIMEOUT_S,
 ) -> dict:
     """Publish a run's stream: RunInfo, every ``(kind, payload)`` in order, end_of_stream.
 
@@ -210,6 +213,12 @@ def publish_messages(
     subscriber_timeout_s : float
         Bound on the wait for subscribers on the sensor keys [s]; on timeout the
         stream is published anyway (and a warning logged).
+    resume_timeout_s : float
+        When every subscriber of the ``ins`` key disappears mid-stream (this
+        source's own link dropped), the stream pauses until they are back, at most
+        this long [s] (``subscribers_lost`` / ``subscribers_back`` in the log;
+        ``pauses`` in the ``end_of_stream`` detail). ``end_of_stream`` likewise waits
+        for its subscribers.
 
     Returns
     -------
@@ -231,10 +240,26 @@ def publish_messages(
     t_first = wall0 = None
     t0 = time.perf_counter()
     log_event(log, "stream_start", run=run, realtime=realtime)
+    had_subscribers = all(p.has_subscribers() for p in pubs.sensors())
+    pauses = 0
     for kind, payload in messages:
         if rt.stop_requested.is_set():
             stopped = True
             break
+        if kind == "ins" and had_subscribers and not pubs.ins.has_subscribers():
+            # every subscriber is gone at once: this source's own link dropped (zenoh closes a link whose BLOCK
+            # put waited too long). Publishing on would throw the rest of the run into the void, end_of_stream
+            # included: wait for the session to reconnect and the subscribers to be known again.
+            pauses += 1
+            t_lost = time.monotonic()
+            log_event(log, "subscribers_lost", logging.WARNING, run=run, epochs=n["ins"])
+            back = _wait_for_sensor_subscribers(rt, pubs, resume_timeout_s)
+            log_event(log, "subscribers_back" if back else "subscribers_not_back", logging.INFO if back else logging.WARNING,
+                      run=run, epochs=n["ins"], waited_s=round(time.monotonic() - t_lost, 3))
+            if not back:
+                had_subscribers = False  # they are really gone: publish the rest without waiting again
+            if realtime > 0 and t_first is not None:
+                wall0 += time.monotonic() - t_lost  # pace on from here, do not rush to catch up
         cls = STREAM_TYPES.get(kind)
         if cls is None:
             raise ValueError(f"kind must be one of {sorted(STREAM_TYPES)}, got {kind!r}")
@@ -254,6 +279,10 @@ def publish_messages(
     detail = {"epochs": n["ins"], **{k: last.get(k, -1) for k in ("ins", "gravity", "truth")}}
     if stopped:
         detail["stopped"] = True
+    if pauses:
+        detail["pauses"] = pauses
+    if not stopped and had_subscribers and not pubs.control.wait_for_subscribers(resume_timeout_s):
+        log_event(log, "no_control_subscribers", logging.WARNING, run=run, waited_s=resume_timeout_s)
     pubs.control.put(rt.stamper.make(Control, command="end_of_stream", detail=detail))
     elapsed = time.perf_counter() - t0
     log_event(

@@ -25,6 +25,7 @@ Each test prints the figure it measured. Every wait is bounded.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import socket
@@ -45,7 +46,7 @@ from gravnav.scenario.world import build_world, matcher_rng, matching_sampler_fo
 from messages import keys
 from messages.codec import decode, encode
 from messages.sequence import SequenceTracker, Stamper
-from messages.types import GravitySample, InsSolution
+from messages.types import GravitySample, InsSolution, RunInfo
 from services.cli import main as cli_main
 from services.common import ServiceRuntime, wait_for_liveliness, zenoh_config
 from services.launcher import Bench, simulated_plan
@@ -221,6 +222,70 @@ def _listening(port: int) -> bool:
         return False
 
 
+def test_a_source_whose_link_drops_pauses_and_still_ends_the_stream(capsys):
+    """The router dies under a paced source: every subscriber disappears at once, so the source pauses instead of
+    publishing the rest of the run (and its end_of_stream) into the void, and resumes once it is reconnected."""
+    from services.stream_source import publish_messages
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    port = int(ep.rsplit(":", 1)[1])
+    run = "fault-source"
+    n_epochs = 600
+    router = spawn("services.router", "--listen", ep)
+    assert wait_until(lambda: _listening(port), 15.0), "router did not listen"
+    tracker = SequenceTracker(start=0)
+    got = {"ins": 0, "eos": None}
+    lock = threading.Lock()
+
+    def on_sample(sample) -> None:
+        msg = decode(sample.payload.to_bytes())
+        with lock:
+            if msg.KIND == "control":
+                got["eos"] = msg
+            else:
+                tracker.track(msg)
+                got["ins"] += msg.KIND == "ins"
+
+    stamper = Stamper(run_id=run, publisher="fault-source-info")
+    info = stamper.make(RunInfo, scenario="fault", seed=0, config_json="{}", matchers=())
+    messages = [(kind, {"t_ns": i * 1_000_000_000, **fields}) for i in range(n_epochs) for kind, fields in (
+        ("ins", {"position": [0.0, 0.0], "velocity": [1.0, 0.0], "covariance": [[1.0, 0.0], [0.0, 1.0]]}),
+        ("gravity", {"anomaly_mgal": 0.0}))]
+    result: dict = {}
+    try:
+        with zenoh.open(zenoh_config("client", connect=[ep])) as sub_s, \
+                ServiceRuntime("simulator", config=zenoh_config("client", connect=[ep]), run_id=run) as rt:
+            sub_s.declare_subscriber(keys.sensor_all(run), on_sample)
+            sub_s.declare_subscriber(keys.control(run), on_sample)
+            th = threading.Thread(target=lambda: result.update(publish_messages(rt, run, info, messages, realtime=150.0)),
+                                  daemon=True)
+            th.start()
+            assert wait_until(lambda: got["ins"] > 100, 15.0), "no message before the fault"
+            router.kill()
+            router.wait(10)
+            t_kill = time.monotonic()
+            time.sleep(1.0)
+            router = spawn("services.router", "--listen", ep)
+            th.join(90)
+            assert not th.is_alive(), "the source never finished"
+            assert wait_until(lambda: got["eos"] is not None, 10.0), "end_of_stream never arrived"
+            t_end = time.monotonic()
+    finally:
+        reap(router)
+    with lock:
+        tracker.end_of_stream("ins", rt.instance, int(got["eos"].detail["ins"]))
+        tracker.end_of_stream("gravity", rt.instance, int(got["eos"].detail["gravity"]))
+        lost, ins_lost = tracker.gaps, tracker.stats("ins", rt.instance).gaps
+    with capsys.disabled():
+        print(f"\nsource under a router SIGKILL + restart (down 1.0 s): paused {result.get('pauses')} time(s), "
+              f"end_of_stream {t_end - t_kill:.1f} s after the kill; {got['ins']} of {n_epochs} ins received, "
+              f"{lost} messages counted lost of {2 * n_epochs}")
+    assert result["epochs"] == n_epochs and result.get("pauses", 0) >= 1
+    assert got["eos"].detail["epochs"] == n_epochs
+    assert got["ins"] + ins_lost == n_epochs  # every epoch received or counted lost
+    assert 0 < ins_lost < n_epochs // 3  # what was in flight at the kill, not the rest of the run
+
+
 # ------------------------------------------------------------------ services killed mid-run in one bench
 PRESET = "strong"
 SEED = 3
@@ -377,6 +442,11 @@ def test_a_killed_matcher_goes_on_from_its_checkpoint(faulty_bench, capsys):
     gap = [line for line in log.splitlines() if "event=stream_gap" in line]
     assert len(gap) == 1, gap
     t_resume = float(_log_field(gap[0], "t_s"))
+    # a process that subscribes mid-stream may get an epoch's INS but not its gravity (published just before): that
+    # first epoch then has no reading, as it had for the restarted process; nothing else may be missing
+    first_has_gravity = _log_field(gap[0], "gravity") == "True"
+    done = next(line for line in log.splitlines() if "event=stream_done" in line)
+    assert int(_log_field(done, "missing_gravity")) == (0 if first_has_gravity else 1), done
     exp = load_experiment(PRESET, matchers=MATCHERS, overrides={"trajectory": {"duration_h": 1.5}})
     world = build_world(exp.runs[0].scenario, SEED)
     case = next(c for c in exp.runs[0].cases if c.label == "pf")
@@ -386,6 +456,8 @@ def test_a_killed_matcher_goes_on_from_its_checkpoint(faulty_bench, capsys):
     for i, epoch in enumerate(world.raw_epochs()):
         if i >= epochs_at_checkpoint and epoch.t < t_resume - 1e-6:
             continue  # written by the killed process after its checkpoint, or lost while it was down
+        if abs(epoch.t - t_resume) < 1e-6 and not first_has_gravity:
+            epoch = dataclasses.replace(epoch, z=float("nan"))
         sample = sampler.push(epoch)
         if sample is not None:
             fixes[sample.k] = (matcher.reset(sample) if sample.k == 0 else matcher.step(sample)).position
