@@ -387,6 +387,9 @@ class _FakePublisher:
     def has_subscribers(self) -> bool:
         return True
 
+    def wait_for_subscribers(self, timeout_s: float) -> bool:
+        return True
+
     def put(self, msg) -> None:
         self._log.append((time.monotonic(), self.key, msg))
 
