@@ -145,7 +145,9 @@ def time_particle_filters(ns=(200, 1000, 10000, 100000), names=("pf", "pc-mapf-g
         "max_rss_mb": float}``. ``cpu_median_ms`` is the process's CPU time per step
         (with one BLAS thread it is the compute time, and a busy host inflates it far less
         than the wall time). The traced peak covers the filter's whole life from
-        construction (state and per-step temporaries), not the maps.
+        construction (state and per-step temporaries), not the maps. With ``pf`` and
+        ``bootstrap-1`` both timed, ``pf_speedup_vs_bootstrap_1`` (CPU medians) and
+        ``step_floor`` (:func:`step_floor`) per N are added.
     """
     maps, samples = particle_filter_scenario()
     out: dict = {}
@@ -166,8 +168,45 @@ def time_particle_filters(ns=(200, 1000, 10000, 100000), names=("pf", "pc-mapf-g
         if "pf" in out and "bootstrap-1" in out:
             out.setdefault("pf_speedup_vs_bootstrap_1", {})[str(n)] = (
                 out["bootstrap-1"][str(n)]["cpu_median_ms"] / out["pf"][str(n)]["cpu_median_ms"])
+            floor = step_floor(n, maps, samples, steps=n_steps or 60)
+            floor["bootstrap_1_over_floor"] = out["bootstrap-1"][str(n)]["median_ms"] / floor["floor_ms"]
+            out.setdefault("step_floor", {})[str(n)] = floor
     out["max_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     return out
+
+
+def step_floor(n: int, maps, samples, steps: int = 60) -> dict:
+    """What every bootstrap-type PF step must do on ``n`` particles, timed alone (medians [ms]).
+
+    ``noise_ms``: drawing the process noise ``N(0, I)`` of shape (n, 2) (numpy's
+    ziggurat); ``lookup_ms``: one bilinear lookup of the fine map at the n particles of
+    the pf's own cloud after its warm-up (the fastest interpolator gravnav has,
+    :mod:`gravnav.maps.stacked`); ``floor_ms`` their sum. No PF that propagates its
+    particles with random process noise and weights them by the map at their new
+    position can take less per step, so ``bootstrap_1_over_floor`` (filled by the
+    caller) bounds how much faster than the single-sample yardstick any such filter,
+    window or not, can be.
+    """
+    from gravnav.maps.stacked import stacked_interpolator
+
+    pf = _make("pf", n, maps)
+    pf.reset(samples[0])
+    for s in samples[1:59]:
+        pf.step(s)
+    cloud = pf.particles
+    lookup = stacked_interpolator([maps.finest])
+    rng = np.random.default_rng(2)
+    noise, look = [], []
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        rng.standard_normal((n, 2))
+        t1 = time.perf_counter()
+        lookup(cloud)
+        t2 = time.perf_counter()
+        noise.append((t1 - t0) * 1e3)
+        look.append((t2 - t1) * 1e3)
+    noise_ms, lookup_ms = float(np.median(noise)), float(np.median(look))
+    return {"noise_ms": noise_ms, "lookup_ms": lookup_ms, "floor_ms": noise_ms + lookup_ms}
 
 
 def _samples(gmap, *, n_samples: int, start, seed: int = 0):
