@@ -47,7 +47,9 @@ a. :func:`pcrlb_full_state` — the bound that counts (ALGORITHM.md §7). State
        z_k = m(p_ins,k - dp_k) + e_k + b_k + v_k,  v_k ~ N(0, sigma_v^2)
        H_k = [-grad m(p_true,k)^T, 0 ... 0, 1, (1)]
 
-   with ``s`` the distance travelled along the true track [m]. The INS part of
+   with ``s`` the distance travelled along the true track [m] (``map_error_model =
+   "gm2"``: the second-order process of :mod:`gravnav.map_error_process`, smooth at
+   zero lag, with ``de/ds`` as a further state). The INS part of
    ``Phi_k, Q_k`` is the error model's discretization composed over the
    interval between matching samples along the true headings
    (:func:`ins_interval_transitions`).
@@ -91,6 +93,9 @@ from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
+
+from gravnav.map_error_process import map_error_blocks
+from gravnav.map_error_process import n_states as map_error_states
 
 __all__ = [
     "InsErrorModelLike",
@@ -449,6 +454,7 @@ def pcrlb_full_state(
     bias_sigma_mgal: float | None = None,
     P0=None,
     match_start: int = 0,
+    map_error_model: str = "gm1",
 ) -> PcrlbResult:
     """Full-state PCRLB: INS error state + Gauss–Markov map error (+ datum bias).
 
@@ -477,11 +483,15 @@ def pcrlb_full_state(
         INS error covariance at sample 0; default ``ins.p0``.
     match_start : int
         First sample counted in ``pcrlb_rmse_m``.
+    map_error_model : {"gm1", "gm2"}
+        The map error's process along track (:mod:`gravnav.map_error_process`):
+        first order (the default, the module docstring's model) or second order with
+        its rate as a further state, ``map_corr_m`` its 1/e distance either way.
 
     Returns
     -------
     PcrlbResult
-        ``covariance`` over ``[dx_INS, e_map, (b)]``.
+        ``covariance`` over ``[dx_INS, e_map, (de_map/ds with gm2), (b)]``.
     """
     K = ins.n_samples
     g = _check_grad(grad, K)
@@ -499,17 +509,24 @@ def pcrlb_full_state(
 
     n_ins = ins.n_states
     i_map = n_ins
-    n = n_ins + 1 + (sig_b is not None)
-    a = np.exp(-np.abs(np.diff(s)) / map_corr_m)
+    n_e = map_error_states(map_error_model)
+    n = n_ins + n_e + (sig_b is not None)
     phi = np.zeros((K - 1, n, n))
     qd = np.zeros((K - 1, n, n))
     phi[:, :n_ins, :n_ins] = ins.phi
     qd[:, :n_ins, :n_ins] = ins.qd
-    phi[:, i_map, i_map] = a
-    qd[:, i_map, i_map] = sig_m**2 * (1.0 - a * a)
+    e = slice(i_map, i_map + n_e)
     p0 = np.zeros((n, n))
     p0[:n_ins, :n_ins] = P_ins
-    p0[i_map, i_map] = sig_m**2
+    if map_error_model == "gm1":  # vectorized: the first-order blocks of every step at once
+        a = np.exp(-np.abs(np.diff(s)) / map_corr_m)
+        phi[:, i_map, i_map] = a
+        qd[:, i_map, i_map] = sig_m**2 * (1.0 - a * a)
+        p0[i_map, i_map] = sig_m**2
+    else:
+        for k, d in enumerate(np.abs(np.diff(s))):
+            phi[k, e, e], qd[k, e, e], _ = map_error_blocks(map_error_model, sig_m**2, map_corr_m, float(d))
+        p0[e, e] = map_error_blocks(map_error_model, sig_m**2, map_corr_m, 0.0)[2]
     h = _position_rows(g, n)
     h[:, i_map] = 1.0
     if sig_b is not None:

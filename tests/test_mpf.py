@@ -138,3 +138,58 @@ def test_on_a_real_cruise_it_is_consistent_and_does_no_harm():
     print(f"NEES {np.mean(nees):.2f} (INS {np.mean(nees_ins):.2f}), RMSE {np.mean(rmse):.0f} m (INS {np.mean(rmse_ins):.0f} m)")
     assert np.mean(nees) < 2.5 and np.mean(nees) < 1.25 * np.mean(nees_ins)
     assert np.mean(rmse) <= 1.2 * np.mean(rmse_ins)
+
+
+# ------------------------------------------------------------- map-error model
+def test_the_first_order_map_error_blocks_are_the_exponential_model():
+    from gravnav.map_error_process import map_error_blocks
+
+    Phi, Q, P = map_error_blocks("gm1", 4.0, 5000.0, 1000.0)
+    a = np.exp(-0.2)
+    assert Phi.shape == Q.shape == P.shape == (1, 1)
+    assert Phi[0, 0] == a and Q[0, 0] == 4.0 * (1.0 - a * a) and P[0, 0] == 4.0
+
+
+def test_the_second_order_map_error_model_is_stationary_smooth_and_has_the_declared_length():
+    """Exact: Phi P Phi^T + Q = P; the correlation (1 + beta d) exp(-beta d) is 1/e at L; composing steps = one step."""
+    from gravnav.map_error_process import GM2_BETA_L, map_error_blocks
+
+    sigma2, L = 6.2**2, 41000.0
+    assert abs((1.0 + GM2_BETA_L) * np.exp(-GM2_BETA_L) - np.exp(-1.0)) < 1e-12
+    Phi, Q, P = map_error_blocks("gm2", sigma2, L, 370.0)
+    np.testing.assert_allclose(Phi @ P @ Phi.T + Q, P, rtol=1e-12, atol=1e-18)
+    assert np.linalg.eigvalsh(Q).min() >= -1e-15
+    Phi_L, _, _ = map_error_blocks("gm2", sigma2, L, L)
+    assert abs((Phi_L @ P)[0, 0] / sigma2 - np.exp(-1.0)) < 1e-12  # cov(e(s + L), e(s)) / sigma^2
+    Phi_2, _, _ = map_error_blocks("gm2", sigma2, L, 740.0)
+    np.testing.assert_allclose(Phi @ Phi, Phi_2, rtol=1e-12, atol=1e-15)
+    # smooth at zero lag: over one interval the misfit changes far less than the first-order model lets it
+    _, Q1, _ = map_error_blocks("gm1", sigma2, L, 370.0)
+    assert Q[0, 0] < 0.01 * Q1[0, 0]
+
+
+def test_with_the_first_order_model_named_the_filter_is_unchanged(paper_world):
+    world, samples, _ = paper_world
+    a = _run(world, samples[:120])
+    b = _run(world, samples[:120], {"map_error_model": "gm1"})
+    np.testing.assert_array_equal(np.array([f.position for f in a]), np.array([f.position for f in b]))
+
+
+def test_the_second_order_model_runs_consistently_and_beats_ins(paper_world):
+    world, samples, truth = paper_world
+    fixes = _run(world, samples, {"map_error_model": "gm2"})
+    pos = np.array([f.position for f in fixes])
+    d = (pos - truth)[59:]
+    cov = np.array([f.covariance for f in fixes])[59:]
+    rmse = float(np.sqrt(np.mean(np.sum(d**2, axis=1))))
+    rmse_ins = float(np.sqrt(np.mean(np.sum((np.array([s.p_ins for s in samples]) - truth)[59:] ** 2, axis=1))))
+    nees = float(np.mean([x @ np.linalg.solve(c, x) for x, c in zip(d, cov)])) / 2.0
+    print(f"paper-sim seed 0, gm2: mpf RMSE {rmse:.0f} m, INS {rmse_ins:.0f} m, NEES/2 {nees:.2f}")
+    assert np.isfinite(pos).all() and fixes[-1].diagnostics["map_error_mgal"] == fixes[-1].diagnostics["map_error_mgal"]
+    assert rmse < 0.5 * rmse_ins
+    assert 0.3 < nees < 3.0
+
+
+def test_an_unknown_map_error_model_is_refused():
+    with pytest.raises(ValueError, match="map_error_model"):
+        make_config("mpf", {"map_error_model": "gm3"})

@@ -443,3 +443,33 @@ def test_zero_gradient_full_state_bound_is_the_simulators_ins_covariance():
     white = pcrlb_white(ins, g, match_start=30)
     ins_rms = pcrlb_rmse(sol.P_ins[idx], 30)
     assert white.pcrlb_rmse_m < full.pcrlb_rmse_m < 0.8 * ins_rms
+
+
+# --------------------------------------------------- second-order map error
+def test_second_order_map_error_limits(tiny_setup):
+    """gm2: no gradient = the INS growth; a very long 1/e distance = a datum bias; one more state."""
+    model, psi, p, idx, ins, s = tiny_setup
+    K = len(idx)
+    brute = naive_propagation(model, psi[:-1], model.initial_covariance())[idx][:, :2, :2]
+    flat = pcrlb_full_state(ins, np.zeros((K, 2)), s, map_error_model="gm2")
+    assert_cov_close(flat.position_covariance, brute)
+    assert flat.covariance.shape[-1] == pcrlb_full_state(ins, np.zeros((K, 2)), s).covariance.shape[-1] + 1
+    g = sinusoidal_gradient(s)
+    biased = pcrlb_white(ins, g, sigma_map_mgal=0.0, sigma_v_mgal=0.5, bias_sigma_mgal=1.0)
+    const = pcrlb_full_state(ins, g, s, sigma_map_mgal=1.0, map_corr_m=1e30, sigma_v_mgal=0.5, map_error_model="gm2")
+    np.testing.assert_allclose(const.position_covariance, biased.position_covariance, rtol=1e-6)
+
+
+def test_a_smooth_map_error_is_more_predictable_than_a_rough_one(tiny_setup):
+    """Same sigma and 1/e distance: the second-order error barely changes per interval, so it costs less position."""
+    model, psi, p, idx, ins, s = tiny_setup
+    g = sinusoidal_gradient(s)
+    rough = pcrlb_full_state(ins, g, s, sigma_map_mgal=1.0, map_corr_m=5000.0, sigma_v_mgal=0.1, match_start=10)
+    smooth = pcrlb_full_state(ins, g, s, sigma_map_mgal=1.0, map_corr_m=5000.0, sigma_v_mgal=0.1, match_start=10,
+                              map_error_model="gm2")
+    white = pcrlb_white(ins, g, sigma_map_mgal=1.0, sigma_v_mgal=0.1, match_start=10)
+    print(f"tiny track: first-order {rough.pcrlb_rmse_m:.1f} m, second-order {smooth.pcrlb_rmse_m:.1f} m, "
+          f"white {white.pcrlb_rmse_m:.1f} m")
+    assert smooth.pcrlb_rmse_m < rough.pcrlb_rmse_m
+    with pytest.raises(ValueError, match="map_error_model"):
+        pcrlb_full_state(ins, g, s, map_error_model="gm3")

@@ -17,6 +17,16 @@ e-folding length ``ell``, the white remainder ``sigma sqrt(1 - c)`` (at least
 deviation ``max(belief datum sigma, |b|)``; it is labelled "estimated". The
 estimate is for evaluation only, never a matcher's belief (ALGORITHM.md §11).
 
+Beside it, the *smooth* full-state bound (``pcrlb_smooth_rmse_m``) models the same
+misfit as the second-order Gauss-Markov process of :mod:`gravnav.map_error_process`
+with the same 1/e distance: the simulated Gaussian-correlated error's own 1/e point
+``sqrt(2) l`` (:func:`gravnav.misfit.gaussian_correlation_for` inverted), or the
+estimated ``ell``. A Gaussian-correlated field is smooth at zero lag; the
+first-order stand-in is rough there and lets the error wander each interval, so a
+filter that models the smoothness (``mpf`` with ``map_error_model = "gm2"``) can beat
+the first-order "bound". Neither is the exact bound of a Gaussian-correlated field
+(not a Markov process); the second-order one is the closer stand-in.
+
 In both, the misfit estimated from the samples is returned (``misfit``) so a
 simulated world shows how well the estimator recovers its known truth. The white
 bound (map error as white noise) and the 2-D random-walk bound are reported beside
@@ -56,11 +66,13 @@ def _noise_model(world, misfit: MisfitModel | None) -> dict:
     cfg = world.config
     if cfg.gravimeter.source == "track" and misfit is not None:
         return {"source": "estimated", "sigma_map": misfit.sigma_correlated_mgal,
-                "corr_m": misfit.correlation_m, "sigma_v": max(misfit.sigma_white_mgal, MIN_WHITE_MGAL),
+                "corr_m": misfit.correlation_m, "corr_1e_m": misfit.correlation_m,
+                "sigma_v": max(misfit.sigma_white_mgal, MIN_WHITE_MGAL),
                 "datum_sigma": max(cfg.belief.datum_sigma_mgal, abs(misfit.datum_mgal))}
     n_avg = max(1, int(round(cfg.sampling.match_interval_s * cfg.sampling.sample_rate_hz)))
     datum = cfg.world.datum_offset_mgal
     return {"source": "truth", "sigma_map": cfg.world.map_error_sigma_mgal, "corr_m": cfg.world.map_error_correlation_m,
+            "corr_1e_m": cfg.world.map_error_correlation_m * np.sqrt(2.0),  # the Gaussian correlation's 1/e point
             "sigma_v": cfg.gravimeter.noise_mgal / np.sqrt(n_avg),
             "datum_sigma": max(cfg.belief.datum_sigma_mgal, abs(datum)) if datum != 0 else None}
 
@@ -80,7 +92,8 @@ def accuracy_bounds(world, samples: list[MatchingSample], *, score_from: int, pe
     Returns
     -------
     dict
-        ``pcrlb_rmse_m`` (full state), ``pcrlb_white_rmse_m``, ``pcrlb_rw_rmse_m`` [m],
+        ``pcrlb_rmse_m`` (full state), ``pcrlb_smooth_rmse_m`` (full state, second-order
+        map error), ``pcrlb_white_rmse_m``, ``pcrlb_rw_rmse_m`` [m],
         ``pcrlb_noise`` ("truth" or "estimated": where the bound's noise model comes
         from), ``gradient_rms_mgal_per_km`` along the true track, ``misfit`` (the
         estimated misfit model as a dict, or None); with ``per_sample`` also
@@ -104,6 +117,10 @@ def accuracy_bounds(world, samples: list[MatchingSample], *, score_from: int, pe
         trans, grad, dist, sigma_map_mgal=max(sigma_map, 1e-6), map_corr_m=noise["corr_m"],
         sigma_v_mgal=sigma_v, bias_sigma_mgal=noise["datum_sigma"], match_start=score_from,
     )
+    smooth = pcrlb_full_state(
+        trans, grad, dist, sigma_map_mgal=max(sigma_map, 1e-6), map_corr_m=noise["corr_1e_m"],
+        sigma_v_mgal=sigma_v, bias_sigma_mgal=noise["datum_sigma"], match_start=score_from, map_error_model="gm2",
+    )
     white = pcrlb_white(trans, grad, sigma_map_mgal=sigma_map, sigma_v_mgal=sigma_v, bias_sigma_mgal=noise["datum_sigma"],
                         P0=None, match_start=score_from)
     q = np.array([s.Q_step for s in samples])
@@ -112,6 +129,7 @@ def accuracy_bounds(world, samples: list[MatchingSample], *, score_from: int, pe
     g_track = world.reference.gradient(traj.p)
     out = {
         "pcrlb_rmse_m": _scored_rmse(full, scored, score_from),
+        "pcrlb_smooth_rmse_m": _scored_rmse(smooth, scored, score_from),
         "pcrlb_white_rmse_m": _scored_rmse(white, scored, score_from),
         "pcrlb_rw_rmse_m": _scored_rmse(rw, scored, score_from),
         "pcrlb_noise": noise["source"],

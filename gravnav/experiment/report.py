@@ -249,15 +249,18 @@ def scenario_notes(name: str, sc: dict, reference: str, paper: dict) -> list[Blo
             f"Accuracy limit: full-state PCRLB {bound:.0f} m"
             + (" with the misfit model estimated from the data (datum state, Gauss-Markov misfit, white remainder; "
                "labelled estimated: the truth of a real cruise is unknown)" if sc.get("pcrlb_noise") == "estimated" else "")
+            + (f"; with the map error smooth at zero lag (second-order Gauss-Markov, the closer stand-in for a "
+               f"Gaussian-correlated error) {sc['pcrlb_smooth_rmse_m']:.0f} m" if sc.get("pcrlb_smooth_rmse_m") else "")
             + (f"; white-map-error bound {sc['pcrlb_white_rmse_m']:.0f} m (optimistic)" if sc.get("pcrlb_white_rmse_m") else "")
             + (f"; 2-D random-walk bound {sc['pcrlb_rw_rmse_m']:.0f} m (diagnostic only, not a bound for this world)"
                if sc.get("pcrlb_rw_rmse_m") else "")
             + "."
         ))
-        better = [label for label, r in sc["matchers"].items() if r.get("rmse_m") is not None and r["rmse_m"] < 0.9 * bound]
+        lowest = min(bound, sc.get("pcrlb_smooth_rmse_m") or bound)  # the stand-ins differ; beating both is the signal
+        better = [label for label, r in sc["matchers"].items() if r.get("rmse_m") is not None and r["rmse_m"] < 0.9 * lowest]
         if better:
             out.append(Paragraph(
-                f"**Warning:** {', '.join(better)} beat the full-state bound by more than 10%: that signals an inverse "
+                f"**Warning:** {', '.join(better)} beat the full-state bounds by more than 10%: that signals an inverse "
                 "crime or truth leaking into a matcher (ALGORITHM.md §10)."
             ))
     note = ordering_note(sc["matchers"], paper)

@@ -5,7 +5,8 @@ matching samples as ``Phi_ins, Q_ins``; plus the map-error and datum states)::
 
     x^n = dp                       horizontal INS position error [m] (particles)
     x^l = [dv, phi, b_g, b_a,      the other 10 INS error states,
-           e_map,                  the map error at the vehicle, first-order Gauss-Markov along track,
+           e_map,                  the map error at the vehicle, first-order Gauss-Markov along track
+                                   (``map_error_model = "gm2"``: second-order, with its rate de/ds),
            b]                      the datum offset (random walk; fixed at 0 with bias = "none")
 
 The true position is ``p = p_INS - dp``, the matching-sample measurement
@@ -118,6 +119,7 @@ from typing import ClassVar
 import numpy as np
 
 from gravnav.conventions import KNOT
+from gravnav.map_error_process import MAP_ERROR_MODELS, map_error_blocks, n_states
 from gravnav.matchers.base import Fix, Matcher, MatcherConfig
 from gravnav.matchers.bias import BIAS_BELIEF_FIELDS, bias_belief_values
 from gravnav.matchers.guard import FitTest
@@ -127,7 +129,11 @@ from gravnav.matchers.resampling import RESAMPLERS, log_sum_exp
 from gravnav.sampling import MatchingSample
 
 _N_INS = 12
-_NL = _N_INS - 2 + 2  # linear states: 10 INS + map error + bias
+_NL = _N_INS - 2 + 2  # linear states: 10 INS + map error + bias (gm2: + the map error's rate, before the bias)
+
+
+def _sym(M: np.ndarray) -> np.ndarray:
+    return 0.5 * (M + M.T)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -187,6 +193,14 @@ class MpfConfig(MatcherConfig):
         Re-initialize when ``SS_INS / SS_fix`` falls below it (module docstring); None = off.
     lost_fit_window : int
         Samples of that test [-].
+    map_error_model : {"gm1", "gm2"}
+        The map error along track: first-order Gauss-Markov (default; what the PCRLB
+        assumes) or second-order, smooth at zero lag (:func:`map_error_blocks`), both
+        with the belief's sigma and 1/e length. A band-limited misfit (a satellite
+        model's omitted short wavelengths, a Gaussian-correlated simulated error)
+        barely changes over one interval; the first-order model lets it wander
+        ``sigma sqrt(2 d / L)`` per interval, and each particle's map-error state then
+        absorbs part of what its position should explain (:mod:`gravnav.map_error_process`).
     """
 
     n_particles: int = 5000
@@ -218,6 +232,7 @@ class MpfConfig(MatcherConfig):
     mu_R: float = 1.0
     lost_fit_ratio: float | None = None
     lost_fit_window: int = 24
+    map_error_model: str = "gm1"
 
     belief_fields: ClassVar[tuple[str, ...]] = (
         "map_error_sigma_mgal", "map_error_correlation_m", "gravimeter_sigma_mgal", "gravimeter_rate_hz",
@@ -254,14 +269,11 @@ class MpfConfig(MatcherConfig):
              "lost_fit_ratio", "> 0 or None")
         need(isinstance(self.lost_fit_window, int) and self.lost_fit_window >= 2, "lost_fit_window", "an integer >= 2")
         need(self.reinit_region in ("ins", "suitability"), "reinit_region", "'ins' or 'suitability'")
+        need(self.map_error_model in MAP_ERROR_MODELS, "map_error_model", f"one of {MAP_ERROR_MODELS}")
         need(0 <= self.resample_threshold <= 1, "resample_threshold", "in [0, 1]")
         need(isinstance(self.nis_window, int) and self.nis_window >= 2, "nis_window", "an integer >= 2")
         need(self.r_scale_max >= 1, "r_scale_max", ">= 1")
         need(isinstance(self.scale_window, int) and self.scale_window >= 1, "scale_window", "an integer >= 1")
-
-
-def _sym(M: np.ndarray) -> np.ndarray:
-    return 0.5 * (M + M.T)
 
 
 @register
@@ -280,8 +292,11 @@ class MarginalizedParticleFilter(Matcher):
         if config.reinit_region == "suitability" and suit is None:
             raise ValueError("reinit_region = 'suitability' needs maps with a suitability layer (a MultiScaleMap)")
         self._resample = RESAMPLERS["systematic"]
-        self._C = np.zeros(_NL)
-        self._C[-2] = 1.0
+        self._ne = n_states(config.map_error_model)  # map-error states
+        self._nl = _NL - 1 + self._ne  # linear states
+        self._ie = _N_INS - 2  # index of e_map among them (the datum is the last)
+        self._C = np.zeros(self._nl)
+        self._C[self._ie] = 1.0
         self._C[-1] = 1.0
 
     # ------------------------------------------------------------------ init
@@ -300,11 +315,13 @@ class MarginalizedParticleFilter(Matcher):
         Lc = np.linalg.cholesky(_sym(Pnn) + 1e-9 * np.eye(2))
         dp = self.rng.standard_normal((N, 2)) @ Lc.T
         G = np.linalg.solve(Pnn + 1e-9 * np.eye(2), Pnl).T  # (10, 2): E[x_ins_rest | dp] = G dp
-        self._xl = np.zeros((N, _NL))
+        self._xl = np.zeros((N, self._nl))
         self._xl[:, : _N_INS - 2] = dp @ G.T
-        P = np.zeros((_NL, _NL))
+        P = np.zeros((self._nl, self._nl))
         P[: _N_INS - 2, : _N_INS - 2] = _sym(Pll - G @ Pnl)
-        P[-2, -2] = cfg.map_error_sigma_mgal**2 * self._r_scale
+        e = slice(self._ie, self._ie + self._ne)
+        P[e, e] = map_error_blocks(cfg.map_error_model, cfg.map_error_sigma_mgal**2 * self._r_scale,
+                                   cfg.map_error_correlation_m, 0.0)[2]
         P[-1, -1] = cfg.bias_sigma0_mgal**2 if cfg.bias == "state" else 1e-12
         if cfg.bias == "state":
             self._xl[:, -1] = cfg.bias_prior_mgal
@@ -327,14 +344,16 @@ class MarginalizedParticleFilter(Matcher):
         Phi = sample.Phi_ins if sample.Phi_ins is not None else np.eye(_N_INS)
         Qi = sample.Q_ins if sample.Q_ins is not None else np.zeros((_N_INS, _N_INS))
         d = float(np.hypot(*np.asarray(sample.delta_s, dtype=float)))
-        a = math.exp(-d / cfg.map_error_correlation_m)
-        A = np.zeros((2 + _NL, 2 + _NL))
+        Phi_e, Q_e, _ = map_error_blocks(cfg.map_error_model, cfg.map_error_sigma_mgal**2 * self._r_scale,
+                                         cfg.map_error_correlation_m, d)
+        e = slice(2 + self._ie, 2 + self._ie + self._ne)
+        A = np.zeros((2 + self._nl, 2 + self._nl))
         A[:_N_INS, :_N_INS] = Phi
-        A[-2, -2] = a
+        A[e, e] = Phi_e
         A[-1, -1] = 1.0
         Q = np.zeros_like(A)
         Q[:_N_INS, :_N_INS] = Qi
-        Q[-2, -2] = cfg.map_error_sigma_mgal**2 * self._r_scale * (1.0 - a * a)
+        Q[e, e] = Q_e
         Q[-1, -1] = cfg.bias_process_sigma_mgal**2 if cfg.bias == "state" else 0.0
         return A, _sym(Q)
 
@@ -401,8 +420,8 @@ class MarginalizedParticleFilter(Matcher):
             self._reinits += 1
             mean_dp, cov = np.zeros(2), np.asarray(sample.P_ins, dtype=float).copy()
             diag["reinitialized"] = True
-        xl_mean = w @ self._xl if not diag["reinitialized"] else np.zeros(_NL)
-        diag.update(n_eff=n_eff, nis_mean=nis_mean, r_scale=self._r_scale, map_error_mgal=float(xl_mean[-2]),
+        xl_mean = w @ self._xl if not diag["reinitialized"] else np.zeros(self._nl)
+        diag.update(n_eff=n_eff, nis_mean=nis_mean, r_scale=self._r_scale, map_error_mgal=float(xl_mean[self._ie]),
                     reinitializations=self._reinits)
         if cfg.bias == "state":  # an estimate only on the map (module docstring, datum reporting)
             diag["bias_mgal"] = float(xl_mean[-1]) if on_map else float("nan")
