@@ -2,7 +2,6 @@
 
 import dataclasses
 import json
-import time
 
 import numpy as np
 import pytest
@@ -31,13 +30,7 @@ def first_samples(world, n):
 
 @pytest.fixture(scope="module")
 def worlds():
-    out, seconds = {}, {}
-    for name in CRUISES + GEOMETRY:
-        t0 = time.perf_counter()
-        out[name] = build_world(load_scenario(name), 0)
-        seconds[name] = time.perf_counter() - t0
-    out["_seconds"] = seconds
-    return out
+    return {name: build_world(load_scenario(name), 0) for name in CRUISES + GEOMETRY}
 
 
 def test_every_new_preset_builds_a_resolved_track_world(worlds):
