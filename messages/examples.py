@@ -29,7 +29,9 @@ from messages.types import (
     Control,
     ErrorReply,
     Fix,
+    GravityBatch,
     GravitySample,
+    InsBatch,
     InsSolution,
     MapInfo,
     Message,
@@ -43,6 +45,7 @@ from messages.types import (
     TileReply,
     TileRequest,
     Truth,
+    TruthBatch,
 )
 
 RUN = "run-0001"
@@ -291,6 +294,25 @@ def _examples() -> dict[str, Message]:
         ),
         ("progress", Progress(**_header("matcher-pc-mapf-gm-1", 12), service="matcher-pc-mapf-gm", epochs=1200,
                               t_ns=1_199_000_000_000, done=False)),
+        (
+            "ins_batch",
+            InsBatch(
+                **_header("simulator-1", 2),
+                t_ns=[120_000_000_000, 121_000_000_000, 122_000_000_000],
+                position=[[1234.5, -678.25], [1237.0, -678.25], [1239.5, -678.0]],
+                velocity=[[2.5, 0.0], [2.5, 0.0], [2.5, 0.25]],
+                covariance=[[[100.0, 0.0], [0.0, 100.0]], [[100.5, 0.25], [0.25, 100.75]],
+                            [[101.0, 0.5], [0.5, 101.5]]],
+            ),
+        ),
+        ("gravity_batch", GravityBatch(**_header("simulator-1", 2), t_ns=[120_000_000_000, 121_000_000_000, 122_000_000_000],
+                                       anomaly_mgal=[-12.375, math.nan, -12.5])),
+        (
+            "truth_batch",
+            TruthBatch(**_header("simulator-1", 2), t_ns=[120_000_000_000, 121_000_000_000, 122_000_000_000],
+                       position=[[1200.0, -650.5], [1202.5, -650.5], [1205.0, -650.25]],
+                       velocity=[[2.5, 0.0], [2.5, 0.0], [2.5, 0.25]]),
+        ),
     ]
     return dict(out)
 

@@ -29,7 +29,7 @@ import numpy as np
 from messages.fields import Bounds, FieldSpec, Finite, Shape, Spec, spec_from_hint
 
 #: Version of the wire contract written by this code (the ``v`` key on the wire).
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 #: Versions the decoder accepts.
 SUPPORTED_SCHEMA_VERSIONS = frozenset({SCHEMA_VERSION})
 
@@ -49,6 +49,10 @@ Vector = Annotated[np.ndarray, Shape("n"), Finite(nan=True)]
 Points = Annotated[np.ndarray, Shape("n", 2), Finite()]
 PointValues = Annotated[np.ndarray, Shape("n", 2), Finite(nan=True)]
 Grid = Annotated[np.ndarray, Shape("ny", "nx"), Finite(nan=True)]
+Covariances = Annotated[np.ndarray, Shape("n", 2, 2), Finite()]
+Readings = Annotated[np.ndarray, Shape("n"), Finite(nan=True)]
+#: Times of validity of a batch's epochs [ns], strictly increasing.
+Times = tuple[int, ...]
 Scalars = dict[str, bool | int | float | str]
 
 ControlCommand = Literal["start", "stop", "end_of_stream", "shutdown"]
@@ -167,6 +171,91 @@ class Truth(Message):
     t_ns: int
     position: Vec2
     velocity: Vec2
+
+
+def _check_batch(msg, *arrays: str) -> None:
+    """A batch's epochs: at least one, strictly increasing ``t_ns``, every array one row per epoch."""
+    n = len(msg.t_ns)
+    if n == 0:
+        raise ValueError("t_ns must hold at least one epoch")
+    if any(b <= a for a, b in zip(msg.t_ns, msg.t_ns[1:])):
+        raise ValueError("t_ns must be strictly increasing")
+    for name in arrays:
+        rows = getattr(msg, name).shape[0]
+        if rows != n:
+            raise ValueError(f"{name} must have one row per epoch ({n}), got {rows}")
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class InsBatch(Message):
+    """Consecutive INS solutions in one message (unpaced streams; WIRE.md, "Epoch batches").
+
+    Epoch ``i`` of the batch is the :class:`InsSolution` ``t_ns[i]``, ``position[i]``,
+    ``velocity[i]``, ``covariance[i]``.
+
+    Attributes
+    ----------
+    t_ns : list of int
+        Times of validity [ns] on the run clock, strictly increasing.
+    position : ndarray (n, 2) float64
+        INS positions, east / north about the map origin [m].
+    velocity : ndarray (n, 2) float64
+        INS velocities, east / north [m/s].
+    covariance : ndarray (n, 2, 2) float64
+        Position error covariances claimed by the INS [m^2].
+    """
+
+    KIND: ClassVar[str] = "ins_batch"
+    t_ns: Times
+    position: Points
+    velocity: Points
+    covariance: Covariances
+
+    def _check(self):
+        _check_batch(self, "position", "velocity", "covariance")
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class GravityBatch(Message):
+    """Consecutive gravimeter measurements in one message (unpaced streams; WIRE.md, "Epoch batches").
+
+    Attributes
+    ----------
+    t_ns : list of int
+        Times of validity [ns] on the run clock, strictly increasing.
+    anomaly_mgal : ndarray (n,) float64
+        Measured gravity anomalies [mGal]; NaN = no valid measurement at that epoch.
+    """
+
+    KIND: ClassVar[str] = "gravity_batch"
+    t_ns: Times
+    anomaly_mgal: Readings
+
+    def _check(self):
+        _check_batch(self, "anomaly_mgal")
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class TruthBatch(Message):
+    """Consecutive true vehicle states in one message (evaluator and recorder only; WIRE.md, "Epoch batches").
+
+    Attributes
+    ----------
+    t_ns : list of int
+        Times of validity [ns] on the run clock, strictly increasing.
+    position : ndarray (n, 2) float64
+        True positions, east / north about the map origin [m].
+    velocity : ndarray (n, 2) float64
+        True velocities, east / north [m/s].
+    """
+
+    KIND: ClassVar[str] = "truth_batch"
+    t_ns: Times
+    position: Points
+    velocity: Points
+
+    def _check(self):
+        _check_batch(self, "position", "velocity")
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -649,6 +738,9 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     RunInfo,
     Progress,
     Sample,
+    InsBatch,
+    GravityBatch,
+    TruthBatch,
 )
 #: Message type by its ``KIND``.
 MESSAGE_BY_KIND: dict[str, type[Message]] = {cls.KIND: cls for cls in MESSAGE_TYPES}

@@ -82,7 +82,7 @@ def test_golden_bytes_decode_to_the_examples(name):
 def test_golden_gravity_bytes_spelled_out():
     # kind, v, header in order, then t_ns (uint64) and the anomaly as float 64
     expected = (
-        b"\x88\xa4kind\xa7gravity\xa1v\x03\xa6run_id\xa8run-0001\xa9publisher\xabsimulator-1"
+        b"\x88\xa4kind\xa7gravity\xa1v\x04\xa6run_id\xa8run-0001\xa9publisher\xabsimulator-1"
         b"\xa3seq\x07\xa8stamp_ns\xcf" + (1_700_000_000_123_456_789 + 7).to_bytes(8, "big")
         + b"\xa4t_ns\xcf" + (7_000_000_000).to_bytes(8, "big")
         + b"\xacanomaly_mgal\xcb" + struct.pack(">d", -12.375)

@@ -23,7 +23,7 @@ import msgpack
 import numpy as np
 import zenoh
 
-VERSION = 3
+VERSION = 4
 SLACK_NS = 60_000_000_000  # the run clock admits a minute either side [ns] (WIRE.md, What a reader admits)
 JOIN_S, IDLE_S = 60.0, 5.0  # wait for the run and its map; after end_of_stream, done after this silence [s]
 CHUNK = re.compile(r"[^/*$?#@\s][^/*$?#\s]*")  # one key chunk

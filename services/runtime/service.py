@@ -60,8 +60,10 @@ class RunClock:
         self.lo_ns, self.hi_ns = int(lo_ns), int(hi_ns)
 
     def admits(self, msg) -> bool:
-        """True for a message without a time of validity, or one inside the window."""
+        """True for a message without a time of validity, or one inside the window (a batch: all its epochs)."""
         t_ns = getattr(msg, "t_ns", None)
+        if type(t_ns) is tuple:  # an epoch batch: increasing times, so its ends decide
+            return self.lo_ns <= t_ns[0] and t_ns[-1] <= self.hi_ns
         return t_ns is None or self.lo_ns <= t_ns <= self.hi_ns
 
     def __repr__(self) -> str:
