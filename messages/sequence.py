@@ -196,6 +196,12 @@ class Stamper:
         self._next[cls.KIND] = seq + 1
         return msg
 
+    def make_numbered(self, cls: type[Message], seq: int, **payload) -> Message:
+        """A new ``cls`` message with sequence number ``seq`` (an epoch batch's number); the counter goes past it."""
+        msg = cls(run_id=self.run_id, publisher=self.publisher, seq=int(seq), stamp_ns=self.clock(), **payload)
+        self._next[cls.KIND] = max(self._next.get(cls.KIND, 0), int(seq) + 1)
+        return msg
+
     def advance(self, kind: str, n: int) -> None:
         """Skip ``n`` sequence numbers of ``kind`` (a restarted source resuming its stream with the numbers it had)."""
         self._next[kind] = self._next.get(kind, 0) + int(n)

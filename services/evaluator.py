@@ -52,7 +52,7 @@ import numpy as np
 from gravnav.conventions import s_to_ns
 from messages import keys
 from messages.codec import DecodeError, decode
-from messages.types import Control, Fix, Metrics, ServiceStatus, Truth
+from messages.types import Control, Fix, Metrics, ServiceStatus, Truth, TruthBatch
 from services.runtime.flow_control import PROGRESS_EVERY_EPOCHS, ProgressReporter
 from services.runtime.logs import log_event, setup_logging
 from services.runtime.presence import Presence, follow
@@ -72,6 +72,14 @@ MATCHER_REPORTS = ("epochs_missing", "samples_skipped", "input_stale_events", "i
 def matcher_label(service: str, instance: str) -> str | None:
     """The label of a matcher's liveliness token (service ``matcher-<label>``), None for other services."""
     return keys.matcher_label(service)
+
+
+def announced_truth_epochs(detail: dict) -> int:
+    """The truth epochs an ``end_of_stream`` detail announces: its ``epochs`` when truth went in batches, else the
+    ``truth`` messages (last seq + 1)."""
+    if int(detail.get("truth_batch", -1)) >= 0:
+        return int(detail.get("epochs", 0))
+    return int(detail.get("truth", -1)) + 1
 
 
 class FixBook:
@@ -95,12 +103,12 @@ class FixBook:
         self.eos: Control | None = None
         self.statuses: dict[str, ServiceStatus] = {}
 
-    def add_truth(self, msg: Truth) -> list[Fix]:
-        """Store a truth sample; return the pending fixes it lets us score."""
+    def add_truth(self, t_ns: int, position: np.ndarray) -> list[Fix]:
+        """Store the true position at ``t_ns``; return the pending fixes it lets us score."""
         with self.lock:
-            if self.sample_t_ns is not None and msg.t_ns not in self.sample_t_ns:
+            if self.sample_t_ns is not None and t_ns not in self.sample_t_ns:
                 return []
-            self.truth[msg.t_ns] = msg.position
+            self.truth[t_ns] = position
             ready = []
             for label, fixes in self.pending.items():
                 keep = []
@@ -188,16 +196,20 @@ class Evaluation:
         self.wake = threading.Event()
 
     # -- zenoh callbacks
-    def on_truth(self, msg: Truth) -> None:
-        with self.book.lock:
-            if msg.t_ns in self.truth_times:
-                return
-            self.truth_times.add(msg.t_ns)
-        for f in self.book.add_truth(msg):
-            self.to_publish.put(f)
-        self.truth_seen[:] = (len(self.truth_times), max(msg.t_ns, self.truth_seen[1]))
+    def on_truth(self, msg: Truth | TruthBatch) -> None:
+        """One truth epoch, or each of a batch's (an epoch that comes twice counts once)."""
+        epochs = zip(msg.t_ns, msg.position) if isinstance(msg, TruthBatch) else ((msg.t_ns, msg.position),)
+        before = self.truth_seen[0]
+        for t_ns, position in epochs:
+            with self.book.lock:
+                if t_ns in self.truth_times:
+                    continue
+                self.truth_times.add(t_ns)
+            for f in self.book.add_truth(t_ns, position):
+                self.to_publish.put(f)
+            self.truth_seen[:] = (len(self.truth_times), max(t_ns, self.truth_seen[1]))
         self.last_truth = time.monotonic()
-        if self.truth_seen[0] % PROGRESS_EVERY_EPOCHS == 0:
+        if self.truth_seen[0] // PROGRESS_EVERY_EPOCHS > before // PROGRESS_EVERY_EPOCHS:
             self.wake.set()  # the main thread reports the progress (never a put from a callback)
 
     def last_activity(self) -> float:
@@ -239,7 +251,7 @@ class Evaluation:
     def start(self) -> None:
         """Declare the subscribers and the liveliness follower, then announce: ready."""
         rt, run = self.rt, self.run
-        rt.subscribe(keys.truth(run), self.on_truth, expected=Truth, publishers=frozenset({self.info.publisher}))
+        rt.subscribe(keys.truth(run), self.on_truth, expected=(Truth, TruthBatch), publishers=frozenset({self.info.publisher}))
         rt.subscribe(keys.fix_all(run), self.on_fix, expected=Fix)
         for label in self.labels:
             rt.subscribe(keys.status(run, keys.matcher_service(label)), functools.partial(self.on_status, label),
@@ -253,8 +265,8 @@ class Evaluation:
         """After a restart: take what the run's recording holds (nothing to take on a fresh start)."""
         from services.files.segments import recorded_run_id, scan_recorded
 
-        kinds = ("truth", "fix", "status", "control")
-        if recorded_run_id(session) != self.run or next(scan_recorded(session, ("truth",)), None) is None:
+        kinds = ("truth", "truth_batch", "fix", "status", "control")
+        if recorded_run_id(session) != self.run or next(scan_recorded(session, ("truth", "truth_batch")), None) is None:
             return  # a fresh start: the stream has not begun
         self.rt.wait_stop(flush_wait_s)  # what came before our subscribers is in the file after the recorder's flush
         counts = dict.fromkeys(kinds, 0)
@@ -273,7 +285,7 @@ class Evaluation:
 
     def _take_recorded(self, topic: str, msg) -> bool:
         """Hand a recorded message to the handler a live one of its key goes to; False when it is not one of ours."""
-        if isinstance(msg, Truth) and msg.publisher == self.info.publisher:
+        if isinstance(msg, (Truth, TruthBatch)) and msg.publisher == self.info.publisher:
             self.on_truth(msg)
         elif isinstance(msg, Fix) and topic.startswith(keys.fix_all(self.run)[:-1]):
             self.on_fix(msg)
@@ -312,7 +324,7 @@ class Evaluation:
                     return False
             if book.eos is None:
                 return False
-        return self.truth_seen[0] >= int(book.eos.detail.get("truth", -1)) + 1
+        return self.truth_seen[0] >= announced_truth_epochs(book.eos.detail)
 
     def wait_complete(self, finish_timeout_s: float) -> bool:
         """Publish metrics until complete (True), or the finish timeout after end_of_stream (True), or a stop (False)."""

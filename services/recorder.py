@@ -187,6 +187,9 @@ class Recorder:
         if msg.KIND == "ins":
             self.ins_written += 1
             self._unflushed = (self.ins_written, msg.t_ns)
+        elif msg.KIND == "ins_batch":  # an epoch batch: its epochs count
+            self.ins_written += len(msg.t_ns)
+            self._unflushed = (self.ins_written, msg.t_ns[-1])
         if self.foxglove is not None:
             self._write_foxglove(self._convert(msg), log_ns, msg.stamp_ns, msg.seq)
 

@@ -48,6 +48,7 @@ from messages.types import RunInfo
 from services.files.mcap_format import McapSessionError
 from services.files.segments import iter_recorded
 from services.files.sessions import recorded_run_info
+from services.runtime.epoch_batches import DEFAULT_EPOCH_BATCH, RAW_KIND, unbatched
 from services.runtime.flow_control import Credits
 from services.runtime.logs import log_event, setup_logging
 from services.runtime.run_context import serve_run_info
@@ -87,8 +88,10 @@ class Recording:
         run = self.info.run_id
         topics = {keys.truth(run): "truth", keys.sensor_ins(run): "ins", keys.sensor_gravity(run): "gravity",
                   keys.sample(run): "sample"}
+        # a raw kind's key also carries its epoch batches (an unpaced recording): both are replayed
         self.items: list[tuple[str, bytes]] = [
-            (topics[m.topic], m.payload) for m in iter_recorded(self.path, topics=topics) if m.kind == topics[m.topic]
+            (m.kind, m.payload) for m in iter_recorded(self.path, topics=topics)
+            if m.kind == topics[m.topic] or RAW_KIND.get(m.kind) == topics[m.topic]
         ]
 
     def counts(self) -> dict[str, int]:
@@ -99,7 +102,25 @@ class Recording:
         return out
 
 
+#: Order of the kinds within one epoch of a source's stream (a sample follows the epoch that completes it).
+_EPOCH_ORDER = {"truth": 0, "ins": 1, "gravity": 2}
+
+
+def _stream_order(item: tuple[str, dict]) -> tuple[int, int]:
+    kind, payload = item
+    return (int(payload["end_t_ns"]), 3) if kind == "sample" else (int(payload["t_ns"]), _EPOCH_ORDER[kind])
+
+
 def _decoded(rt: ServiceRuntime, recording: Recording) -> Iterator[tuple[str, dict]]:
+    """:func:`_accepted`, in the source's epoch order when the recording holds epoch batches (their epochs,
+    one by one, interleaved again: truth, ins, gravity per epoch, each sample after the epoch that completed it)."""
+    items = _accepted(rt, recording)
+    if any(kind in RAW_KIND for kind, _ in recording.items):
+        return iter(sorted(items, key=_stream_order))  # stable: equal keys keep their recorded order
+    return items
+
+
+def _accepted(rt: ServiceRuntime, recording: Recording) -> Iterator[tuple[str, dict]]:
     """``(kind, payload fields)`` of each recorded item of the recorded run's source, inside its run clock.
 
     Undecodable items, items of any other publisher (a foreign client on the sensor
@@ -122,6 +143,8 @@ def _decoded(rt: ServiceRuntime, recording: Recording) -> Iterator[tuple[str, di
             rt.count("ignored_foreign")
         elif not clock.admits(msg):
             rt.count("rejected_time")
+        elif kind in RAW_KIND:  # a recorded batch: its epochs, one by one (batched again when unpaced)
+            yield from unbatched(kind, payload_fields(msg))
         else:
             yield kind, payload_fields(msg)
 
@@ -136,7 +159,7 @@ def _replay_cruise(args, zconfig, log) -> int:
     matchers = [m for m in args.matchers.split(",") if m]
     with ServiceRuntime(SERVICE, config=zconfig, instance=args.instance, run_id=args.run, logger=log, announce=False) as rt:
         return serve_world(rt, args.run, scenario, args.seed, matchers, realtime=args.realtime,
-                           autostart=args.autostart, log=log)
+                           autostart=args.autostart, log=log, epoch_batch=args.epoch_batch)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -159,6 +182,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--realtime", type=float, default=0.0, help="pace at X times the recorded run clock; 0 = as fast as the subscribers take it (default)"
     )
     parser.add_argument("--autostart", action="store_true", help="start at once instead of waiting for the start control")
+    parser.add_argument("--epoch-batch", type=int, default=DEFAULT_EPOCH_BATCH, metavar="B",
+                        help=f"unpaced, publish the raw epochs in batches of B (default {DEFAULT_EPOCH_BATCH}; 1 = one "
+                             "message per epoch; messages/WIRE.md, Epoch batches)")
     parser.add_argument("--subscriber-timeout", type=float, default=10.0, help="bound on the wait for sensor subscribers [s] (default 10)")
     parser.add_argument("--id", dest="instance", default=None, help="instance id (default replayer-<pid>-<hex>)")
     parser.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
@@ -181,7 +207,8 @@ def serve_recording(rt: ServiceRuntime, recording: Recording, args, log: logging
         return 0
     skipped, messages = skip_published(_decoded(rt, recording), resume, rt.stamper)
     detail = publish_messages(rt, run, info, messages, realtime=args.realtime, log=log, publishers=pubs,
-                              subscriber_timeout_s=args.subscriber_timeout, credits=credits, counts_before=skipped)
+                              subscriber_timeout_s=args.subscriber_timeout, credits=credits, counts_before=skipped,
+                              epoch_batch=args.epoch_batch)
     status_pub.put(rt.status_message("done", {"mcap": str(args.mcap), "recorded_run": rec.run_id, **detail}))
     log_event(log, "replayed", run=run, mcap=str(args.mcap), recorded_run=rec.run_id, **detail)
     end_again_for_latecomers(rt, credits, pubs.control, detail, listener, log)
@@ -203,6 +230,8 @@ def checked_args(argv: list[str] | None) -> tuple[argparse.Namespace, object]:
         parser.error(f"--seed must be >= 0 (numpy SeedSequence entropy), got {args.seed}")
     if not args.subscriber_timeout >= 0:
         parser.error(f"--subscriber-timeout must be >= 0, got {args.subscriber_timeout}")
+    if args.epoch_batch < 1:
+        parser.error(f"--epoch-batch must be >= 1 [epochs], got {args.epoch_batch}")
     try:
         return args, zenoh_config_from_args(args)
     except ValueError as exc:

@@ -82,7 +82,7 @@ import numpy as np
 from gravnav.conventions import NS_PER_S, LocalFrame
 from gravnav.maps.grid import GravityMap
 from gravnav.maps.pyramid import MultiScaleMap
-from messages.types import Fix, InsSolution, Message, Truth
+from messages.types import Fix, InsBatch, InsSolution, Message, Truth, TruthBatch
 
 #: Folder of the official Foxglove JSON Schemas used here.
 SCHEMA_DIR = Path(__file__).resolve().with_name("foxglove_schemas")
@@ -119,6 +119,13 @@ _FIX_PALETTE = (
     (0.74, 0.74, 0.13),
     (0.55, 0.34, 0.29),
 )
+
+
+class _Epoch(NamedTuple):
+    """One epoch of a batch, as the converter reads a message: time of validity [ns] and position [m]."""
+
+    t_ns: int
+    position: np.ndarray
 
 
 class FoxgloveRecord(NamedTuple):
@@ -336,12 +343,20 @@ class FoxgloveConverter:
             return self._records("truth", msg, velocity=msg.velocity, color=TRUTH_COLOR)
         if isinstance(msg, InsSolution):
             return self._records("ins", msg, covariance=msg.covariance, velocity=msg.velocity, color=INS_COLOR)
+        if isinstance(msg, TruthBatch):  # an epoch batch: the records of each of its epochs
+            return [r for i, t in enumerate(msg.t_ns)
+                    for r in self._records("truth", _Epoch(t, msg.position[i]), velocity=msg.velocity[i], color=TRUTH_COLOR)]
+        if isinstance(msg, InsBatch):
+            return [r for i, t in enumerate(msg.t_ns)
+                    for r in self._records("ins", _Epoch(t, msg.position[i]), covariance=msg.covariance[i],
+                                           velocity=msg.velocity[i], color=INS_COLOR)]
         if isinstance(msg, Fix):
             meta = {"matcher": msg.matcher, "k": msg.k, "matched": str(msg.matched).lower(), "compute_ms": msg.compute_ms}
             return self._records(f"fix/{msg.matcher}", msg, covariance=msg.covariance, color=fix_color(msg.matcher), metadata=meta)
         return []
 
     def _records(self, stream: str, msg, *, covariance=None, velocity=None, color=None, metadata=None) -> list[FoxgloveRecord]:
+        """The records of one epoch of ``stream`` (``msg``: its ``t_ns`` and ``position``)."""
         out = []
         if self.frame is not None:
             fix = location_fix(

@@ -231,12 +231,23 @@ class Credits:
 
     def before_epoch(self, t_ns: int) -> None:
         """Block until publishing the epoch of ``t_ns`` keeps every gating consumer within the window."""
+        self.before_epochs((t_ns,))
+
+    def before_epochs(self, times) -> None:
+        """:meth:`before_epoch` for consecutive epochs published at once (an epoch batch; at most a window of them).
+
+        One wait, for the last epoch's floor: the floors of the earlier ones are older.
+        """
+        times = [int(t) for t in times]
+        if len(times) > self.window:
+            raise ValueError(f"an epoch batch must not exceed the credit window ({self.window}), got {len(times)}")
         with self.cv:
+            self.published.extend(times[:-1])
             if self.paced:
                 self._wait(None)
             elif len(self.published) == self.window:
                 self._wait(self.published[0])
-            self.published.append(int(t_ns))
+            self.published.append(times[-1])
 
     def _wait(self, floor_ns: int | None) -> None:
         holding = self._holding(floor_ns)

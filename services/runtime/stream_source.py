@@ -46,12 +46,15 @@ from typing import Iterable, Iterator
 
 from gravnav.conventions import ns_to_s
 from messages import keys
-from messages.types import Control, GravitySample, InsSolution, Message, RunInfo, Sample, Truth
+from messages.types import (Control, GravityBatch, GravitySample, InsBatch, InsSolution, Message, RunInfo, Sample,
+                            Truth, TruthBatch)
+from services.runtime.epoch_batches import RAW_KIND, batched
 from services.runtime.logs import log_event
 from services.runtime.service import BusPublisher, ServiceRuntime
 
 #: Message type of each stream kind a source publishes.
-STREAM_TYPES: dict[str, type[Message]] = {"truth": Truth, "ins": InsSolution, "gravity": GravitySample, "sample": Sample}
+STREAM_TYPES: dict[str, type[Message]] = {"truth": Truth, "ins": InsSolution, "gravity": GravitySample, "sample": Sample,
+                                          "truth_batch": TruthBatch, "ins_batch": InsBatch, "gravity_batch": GravityBatch}
 #: Header fields of every message (not part of a payload).
 HEADER_FIELDS = frozenset(f.name for f in dataclasses.fields(Message))
 #: Default bound on the wait for sensor subscribers [s].
@@ -226,7 +229,8 @@ class _Stream:
                  credits=None, counts_before: dict | None = None):
         self.rt, self.run, self.pubs, self.log = rt, run, pubs, log
         self.credits = credits  # paced (Credits.paced), it only waits for a held consumer's restart
-        self.by_kind = {"truth": pubs.truth, "ins": pubs.ins, "gravity": pubs.gravity, "sample": pubs.sample}
+        self.by_kind = {"truth": pubs.truth, "ins": pubs.ins, "gravity": pubs.gravity, "sample": pubs.sample,
+                        "truth_batch": pubs.truth, "ins_batch": pubs.ins, "gravity_batch": pubs.gravity}
         self.pacing = _Pacing(realtime)
         self.resume_timeout_s = resume_timeout_s
         self.n = {kind: int((counts_before or {}).get(kind, 0)) for kind in STREAM_TYPES}  # a resumed stream's too
@@ -252,23 +256,34 @@ class _Stream:
         """Publish one message (after its pacing delay); False when a stop request cut the stream."""
         if self.rt.stop_requested.is_set():
             return False
-        if kind == "ins" and self.had_subscribers and not self.pubs.ins.has_subscribers():
+        ins = kind in ("ins", "ins_batch")
+        if ins and self.had_subscribers and not self.pubs.ins.has_subscribers():
             self._wait_for_link()
         cls = STREAM_TYPES.get(kind)
         if cls is None:
             raise ValueError(f"kind must be one of {sorted(STREAM_TYPES)}, got {kind!r}")
-        delay = self.pacing.delay_s(int(payload["t_ns"]))
+        batch = kind in RAW_KIND
+        times = payload["t_ns"] if batch else (payload["t_ns"],)
+        delay = self.pacing.delay_s(int(times[-1]))
         if delay > 0 and self.rt.wait_stop(delay):
             return False
-        if kind == "ins" and self.credits is not None:
-            self.credits.before_epoch(int(payload["t_ns"]))  # never more than the window ahead of the slowest consumer
+        if ins and self.credits is not None:
+            self.credits.before_epochs(times)  # never more than the window ahead of the slowest consumer
             if self.rt.stop_requested.is_set():
                 return False
-        self.by_kind[kind].put(self.rt.stamper.make(cls, **payload))
+        if batch:
+            fields = dict(payload)
+            msg = self.rt.stamper.make_numbered(cls, fields.pop("seq"), **fields)
+        else:
+            msg = self.rt.stamper.make(cls, **payload)
+        self.by_kind[kind].put(msg)
         if kind == "sample" and self.credits is not None:
             self.credits.sample_published(int(payload["end_t_ns"]))  # its consumers are then up to date
+        before = self.n["ins"]
         self.n[kind] += 1
-        if kind == "ins" and self.n["ins"] % PROGRESS_EVERY == 0:
+        if batch:
+            self.n[RAW_KIND[kind]] += len(times)  # the raw kinds count epochs, batched or not
+        if ins and self.n["ins"] // PROGRESS_EVERY > before // PROGRESS_EVERY:
             log_event(self.log, "stream_progress", run=self.run, epochs=self.n["ins"],
                       elapsed_s=f"{time.perf_counter() - self.t0:.1f}")
         return True
@@ -276,7 +291,7 @@ class _Stream:
     def end(self, stopped: bool) -> dict:
         """Publish ``end_of_stream`` (after waiting for its subscribers) and return its detail."""
         last = self.rt.stamper.last_seq()
-        detail = {"epochs": self.n["ins"], **{k: last.get(k, -1) for k in ("ins", "gravity", "truth", "sample")}}
+        detail = {"epochs": self.n["ins"], **{k: last.get(k, -1) for k in ("ins", "gravity", "truth", "sample", *RAW_KIND)}}
         if stopped:
             detail["stopped"] = True
         if self.pauses:
@@ -306,6 +321,7 @@ def publish_messages(
     resume_timeout_s: float = RESUME_TIMEOUT_S,
     credits=None,
     counts_before: dict | None = None,
+    epoch_batch: int = 1,
 ) -> dict:
     """Publish a run's stream: RunInfo, every ``(kind, payload)`` in order, end_of_stream.
 
@@ -341,6 +357,10 @@ def publish_messages(
     counts_before : dict, optional
         Messages per kind a source restarted mid-run published before it died
         (``services.runtime.resume``): the counts go on from there.
+    epoch_batch : int
+        Unpaced, publish the raw epochs in batches of this many
+        (:mod:`services.runtime.epoch_batches`; 1 = one message per epoch). Paced
+        streams are never batched.
 
     Returns
     -------
@@ -358,6 +378,9 @@ def publish_messages(
     pubs.run_info.put(info)
     log_event(log, "stream_start", run=run, realtime=realtime)
     stream = _Stream(rt, run, pubs, realtime, log, resume_timeout_s, credits, counts_before)
+    if realtime == 0 and epoch_batch > 1:
+        size = min(int(epoch_batch), credits.window) if credits is not None else int(epoch_batch)
+        messages = batched(messages, size, counts_before)
     stopped = not all(stream.publish(kind, payload) for kind, payload in messages)
     return stream.end(stopped)
 

@@ -121,12 +121,13 @@ def world_messages(world) -> Iterator[tuple[str, dict]]:
 
 
 def serve_world(rt: ServiceRuntime, run: str, config, seed: int, matchers: list[str], *, realtime: float = 0.0,
-                autostart: bool = False, log: logging.Logger) -> int:
+                autostart: bool = False, log: logging.Logger, epoch_batch: int = 1) -> int:
     """Be the source of ``run``: the world of ``(config, seed)`` on the bus (the module docstring's steps).
 
     ``config`` is resolved first (``resolve_cruise``: a cruise's interval, duration and
     map region come from its track), so every service of the run sees the same
-    resolved scenario in the run description. Returns the exit code.
+    resolved scenario in the run description; unpaced, the raw epochs go out in batches of
+    ``epoch_batch`` (``services.runtime.epoch_batches``). Returns the exit code.
     """
     from gravnav.scenario.world import build_world, resolve_cruise
     from services.runtime.flow_control import Credits
@@ -149,7 +150,7 @@ def serve_world(rt: ServiceRuntime, run: str, config, seed: int, matchers: list[
         return 0
     skipped, messages = skip_published(stream, resume, rt.stamper)
     eos = publish_messages(rt, run, info, messages, realtime=realtime, log=log, publishers=pubs,
-                           credits=credits, counts_before=skipped)
+                           credits=credits, counts_before=skipped, epoch_batch=epoch_batch)
     status_pub.put(rt.status_message("done", {"scenario": config.name, "seed": seed, **eos}))
     log_event(log, "stream_done", **eos)
     end_again_for_latecomers(rt, credits, pubs.control, eos, listener, log)
