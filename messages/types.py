@@ -30,8 +30,9 @@ from messages.fields import Bounds, FieldSpec, Finite, Shape, Spec, spec_from_hi
 
 #: Version of the wire contract written by this code (the ``v`` key on the wire).
 SCHEMA_VERSION = 4
-#: Versions the decoder accepts.
-SUPPORTED_SCHEMA_VERSIONS = frozenset({SCHEMA_VERSION})
+#: Versions the decoder accepts: 3 has the same kinds as 4 without the epoch batches, so its messages (a session
+#: recorded before) read as they are.
+SUPPORTED_SCHEMA_VERSIONS = frozenset({3, SCHEMA_VERSION})
 
 Count = Annotated[int, Bounds(ge=0)]
 #: A finite float (no NaN, no infinity): positions, times, geometry.

@@ -9,6 +9,7 @@ module; a replay of its recording runs once more through the whole bus.
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -72,7 +73,8 @@ def test_bench_counts_messages_without_gaps(bench_run):
     bus = results["bus"]
     assert bus["end_of_stream"]["epochs"] == 5401
     kinds = {s["kind"]: s for s in bus["streams"]}
-    assert kinds["truth"]["received"] == 5401
+    assert kinds["truth_batch"]["received"] == math.ceil(5401 / 60)  # unpaced: epoch batches of 60 (WIRE.md)
+    assert "truth" not in kinds
     assert sum(s["gaps"] for s in bus["streams"]) == 0
     for label, m in bus["matchers"].items():
         assert m["fixes_received"] == m["fixes_published"] == 91
@@ -140,7 +142,8 @@ def test_mcap_info_summarizes_the_recording(bench_run, capsys):
     out, plan, _ = bench_run
     assert cli_main(["mcap", "info", str(out / "session.mcap")]) == 0
     text = capsys.readouterr().out
-    assert f"gravnav/{plan.run_id}/sensor/gravity" in text and "5401" in text
+    assert f"gravnav/{plan.run_id}/sensor/gravity" in text and "gravity_batch" in text
+    assert f"{math.ceil(5401 / 60):>8}" in text  # the batches of the unpaced stream
     assert "seq gaps:    0" in text
 
 

@@ -293,7 +293,9 @@ def test_replay_reproduces_the_recorded_payloads_under_a_new_run(recording, rout
     recorded = {k: [decode(d) for key, d in recording.sent if key == keyf(RUN)] for k, keyf in
                 (("truth", keys.truth), ("ins", keys.sensor_ins), ("gravity", keys.sensor_gravity), ("sample", keys.sample))}
     recorded_order = [decode(d).KIND for k, d in recording.sent if decode(d).KIND in recorded]
-    proc = spawn("services.replayer", "--run", NEW_RUN, "--mcap", str(recording.path), "--mode", "client", "--connect", router)
+    # one message per epoch, as recorded (an unpaced replay batches by default: WIRE.md, Epoch batches)
+    proc = spawn("services.replayer", "--run", NEW_RUN, "--mcap", str(recording.path), "--mode", "client", "--connect", router,
+                 "--epoch-batch", "1")
     try:
         with client(router, "replay-tester", NEW_RUN) as rt:
             sink = Sink()
@@ -324,7 +326,8 @@ def test_replay_reproduces_the_recorded_payloads_under_a_new_run(recording, rout
         assert {(m.run_id, m.publisher) for m in got} == {(NEW_RUN, replayer_id)} and replayer_id != SIM
     assert [m.KIND for _, m in sink.items if m.KIND in recorded] == recorded_order
     assert len(eos) == 1 and eos[0].detail == {"epochs": EPOCHS, "ins": EPOCHS - 1, "gravity": EPOCHS - 1, "truth": EPOCHS - 1,
-                                               "sample": EPOCHS // 10 - 1}
+                                               "sample": EPOCHS // 10 - 1, "truth_batch": -1, "ins_batch": -1,
+                                               "gravity_batch": -1}
     assert [payload_fields(m) for m in sink.of("run_info")] == [payload_fields(rec_info)]
     assert (status.service, status.state, status.dropped_malformed) == ("replayer", "done", 0)
     assert "event=replayed" in err
@@ -428,7 +431,8 @@ def test_publish_stream_paces_by_the_run_clock_and_stops_on_request():
     info = run_info_message(rt.stamper)
     epochs = [tuple(dict(p, t_ns=100_000_000 * i) for p in epoch_payloads(i)) for i in range(5)]  # 0.4 s of run clock
     detail = publish_stream(rt, RUN, info, epochs, realtime=2.0, log=None)
-    assert detail == {"epochs": 5, "ins": 4, "gravity": 4, "truth": 4, "sample": -1}
+    assert detail == {"epochs": 5, "ins": 4, "gravity": 4, "truth": 4, "sample": -1,  # paced: never batched
+                      "truth_batch": -1, "ins_batch": -1, "gravity_batch": -1}
     stream = [(t, m) for t, k, m in rt.puts if m.KIND in ("truth", "ins", "gravity")]
     assert [m.KIND for _, m in stream] == ["truth", "ins", "gravity"] * 5
     assert rt.puts[0][2] is info and rt.puts[-1][2].command == "end_of_stream"
@@ -448,7 +452,8 @@ def test_publish_stream_paces_by_the_run_clock_and_stops_on_request():
             yield e
 
     assert publish_stream(rt, RUN, info, stopping(), realtime=0.0) == {"epochs": 2, "ins": 1, "gravity": 1, "truth": 1, "sample": -1,
-                                                                    "stopped": True}
+                                                                    "truth_batch": -1, "ins_batch": -1,
+                                                                    "gravity_batch": -1, "stopped": True}
     with pytest.raises(ValueError, match="realtime"):
         publish_stream(rt, RUN, info, epochs, realtime=-1.0)
 

@@ -8,6 +8,7 @@ deploy/security/ carry ``@PLACEHOLDER@``s; each test substitutes them into a tmp
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import socket
@@ -433,16 +434,17 @@ def test_bench_runs_through_the_acl_router_with_per_service_users(tmp_path):
             router.wait(5)
         log.close()
     bus = results["bus"]
-    truth_at_evaluator = sum(s["received"] for s in bus["streams"] if s["kind"] == "truth")
+    # unpaced, the epochs travel in batches of 60 (messages/WIRE.md, Epoch batches)
+    truth_at_evaluator = sum(s["received"] for s in bus["streams"] if s["kind"] == "truth_batch")
     fixes = {label: (m["fixes_published"], m["fixes_received"]) for label, m in bus["matchers"].items()}
     print(f"\nbench through the ACL router: {wall:.1f} s wall, truth at the evaluator {truth_at_evaluator}, "
           f"fixes (published, received) {fixes}, spying matcher got {dict(spied)}; forged evaluator status: {forged}, "
           f"refused by the launcher's roster: {results['bench']['refused_statuses']}")
     epochs = bus["end_of_stream"]["epochs"]
-    assert epochs > 0 and truth_at_evaluator == epochs
+    assert epochs > 0 and truth_at_evaluator == math.ceil(epochs / 60)
     for label, (published, received) in fixes.items():
         assert published > 0 and received == published, (label, published, received)
-    assert spied["ins"] == epochs, spied  # the spy is a working matcher session ...
+    assert spied["ins"] == math.ceil(epochs / 60), spied  # the spy is a working matcher session ...
     assert spied["truth"] == 0, "a matcher user received truth"  # ... that never gets truth
     assert forged["real_evaluator"] and forged["seen_by_launcher_user"] == 0, forged  # the router dropped the forgery
     assert results["bench"]["refused_statuses"] == []  # nothing forged even reached the launcher

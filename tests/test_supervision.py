@@ -67,9 +67,10 @@ def _killer(child_name: str, seen: dict):
     def hook(bench: Bench) -> None:
         def run() -> None:
             with zenoh.open(zenoh_config("client", connect=[bench.endpoint])) as s:
-                def on_ins(smp) -> None:
+                def on_ins(smp) -> None:  # by epoch (1 Hz from t = 0): one INS message or a batch of them
                     m = decode(smp.payload.to_bytes())
-                    seen["stamps"].setdefault(m.seq, m.stamp_ns)
+                    for t in (m.t_ns if isinstance(m.t_ns, tuple) else (m.t_ns,)):
+                        seen["stamps"].setdefault(t // 1_000_000_000, m.stamp_ns)
 
                 sub = s.declare_subscriber(keys.sensor_ins(bench.plan.run_id), on_ins)
                 seen["reached"] = wait_until(lambda: max(seen["stamps"], default=-1) >= KILL_AT_SEQ, 60.0, step_s=0.002)
@@ -100,10 +101,19 @@ def _bench(tmp_path, child: str):
     return out, results, tracks, seen
 
 
+def _recorded_epochs(out) -> list[int]:
+    """The INS epochs (1 Hz from t = 0) in the session, all segments, in recorded order (single or batched)."""
+    out_epochs = []
+    for m in iter_recorded(out / "session.mcap", kinds=["ins", "ins_batch"]):
+        t = decode(m.payload).t_ns
+        out_epochs += [x // 1_000_000_000 for x in (t if isinstance(t, tuple) else (t,))]
+    return out_epochs
+
+
 def _recorder_loss(out, seen: dict) -> tuple[int, float, float]:
     """INS epochs missing from the session (all segments), the source's wall time over which they were published [s],
     and their stream time [s]."""
-    recorded = {decode(m.payload).seq for m in iter_recorded(out / "session.mcap", kinds=["ins"])}
+    recorded = set(_recorded_epochs(out))
     lost = sorted(set(seen["stamps"]) - recorded)
     if not lost:
         return 0, 0.0, 0.0
@@ -129,7 +139,7 @@ def test_a_child_killed_mid_run_is_restarted_and_the_run_completes(tmp_path, off
         np.testing.assert_array_equal(tracks[label], offline["tracks"][label], err_msg=label)
     lost = _recorder_loss(out, seen)
     with capsys.disabled():
-        print(f"\n{child} SIGKILL at ins seq {seen['killed_at_seq']}: restarted, down {fault['downtime_s']:.2f} s; "
+        print(f"\n{child} SIGKILL at INS epoch {seen['killed_at_seq']}: restarted, down {fault['downtime_s']:.2f} s; "
               f"bench {seen['bench_s']:.1f} s; recording misses {lost[0]} INS epochs "
               f"({lost[2]:.0f} s of stream published over {lost[1]:.3f} s); "
               f"segments {[p.name for p in session_segments(out / 'session.mcap')]}")
@@ -151,8 +161,9 @@ def _recorder(out, results, tracks, offline, lost) -> None:
     # what `gravnav replay` would stream: both segments, in order, the lost epochs the only gap
     from services.replayer import Recording
 
-    ins = [decode(data).seq for kind, data in Recording(out / "session.mcap").items if kind == "ins"]
-    assert len(ins) == 3601 - lost[0] and ins == sorted(ins)
+    ins = [t // 1_000_000_000 for kind, data in Recording(out / "session.mcap").items if kind in ("ins", "ins_batch")
+           for t in (decode(data).t_ns if kind == "ins_batch" else (decode(data).t_ns,))]
+    assert len(set(ins)) == 3601 - lost[0] and ins == sorted(ins)
     # the stream waited for the new recorder: what is lost is what the dead one had not flushed, within the window
     assert 0 < lost[0] <= CREDIT_WINDOW_EPOCHS, lost
     assert results["bus"]["end_of_stream"]["credit_holds"] == 1
@@ -160,13 +171,13 @@ def _recorder(out, results, tracks, offline, lost) -> None:
 
 def _evaluator(out, results, tracks, offline, lost) -> None:
     rebuilt = results["bus"]["evaluator_rebuilt"]
-    assert rebuilt["fixes"] > 0 and rebuilt["truth_read"] > KILL_AT_SEQ, rebuilt
+    assert rebuilt["fixes"] > 0 and rebuilt["truth_read"] + 60 * rebuilt["truth_batch_read"] > KILL_AT_SEQ, rebuilt
     assert lost[0] == 0
 
 
 def _simulator(out, results, tracks, offline, lost) -> None:
     eos = results["bus"]["end_of_stream"]
-    assert eos["epochs"] == 3601 and eos["ins"] == 3600, eos
+    assert eos["epochs"] == 3601 and eos["ins_batch"] == 3601 // 60, eos  # unpaced: batches of 60 epochs
     assert lost[0] == 0
 
 
