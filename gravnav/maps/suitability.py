@@ -73,9 +73,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy import ndimage
 
 from gravnav.maps.grid import GravityMap
+
+def _ndimage():
+    """``scipy.ndimage``, imported on first use (a process that only reads maps never pays for it)."""
+    from scipy import ndimage
+
+    return ndimage
+
 
 #: Bumped whenever the computation changes, so stale cache files are not reused.
 ALGORITHM_VERSION = "suitability-v1"
@@ -199,7 +205,7 @@ def _gradient_axis(v: np.ndarray, h: float, axis: int) -> np.ndarray:
 
 def _box(a: np.ndarray, w: int) -> np.ndarray:
     """Mean over the ``w x w`` window, zero outside the grid."""
-    return ndimage.uniform_filter(a, size=w, mode="constant", cval=0.0)
+    return _ndimage().uniform_filter(a, size=w, mode="constant", cval=0.0)
 
 
 def _tail(k: int) -> slice:
