@@ -2,9 +2,7 @@
 
 It fetches the run description, rebuilds the run's world for the accuracy bound
 (the PCRLB needs the true track's gradients and the INS model; the world is
-deterministic in config and seed) on a thread of its own while the run goes on (it
-is ready at once; until the matching samples are known every truth epoch is kept),
-and listens to ``truth``, every
+deterministic in config and seed), and then listens to ``truth``, every
 ``fix/<matcher>``, the services' ``status`` and ``control``. Each fix is scored at
 once against the truth of the same ``t_ns`` and a ``metrics`` message goes out
 (the live table). When every expected matcher has said ``done`` and delivered
@@ -105,12 +103,6 @@ class FixBook:
         self.eos: Control | None = None
         self.statuses: dict[str, ServiceStatus] = {}
 
-    def keep_only(self, sample_t_ns: set[int]) -> None:
-        """From now on keep only the truth at ``sample_t_ns``; drop what is kept at other times."""
-        with self.lock:
-            self.sample_t_ns = set(sample_t_ns)
-            self.truth = {t: p for t, p in self.truth.items() if t in self.sample_t_ns}
-
     def add_truth(self, t_ns: int, position: np.ndarray) -> list[Fix]:
         """Store the true position at ``t_ns``; return the pending fixes it lets us score."""
         with self.lock:
@@ -188,15 +180,9 @@ class Evaluation:
     """
 
     def __init__(self, rt: ServiceRuntime, run: str, info, labels: list[str], world, log: logging.Logger):
-        self.rt, self.run, self.info, self.labels, self.log = rt, run, info, labels, log
-        self.book = FixBook()  # every truth kept until the samples are known (then only theirs)
-        self.world = self.samples = None
-        self._world_error: BaseException | None = None
-        # the world (for the samples' times, the bound and the results) is built beside the stream:
-        # the evaluator is ready at once instead of last (its 2-3 s of CPU overlap the run)
-        self._world_thread = threading.Thread(target=self._build_world, args=(world,), name="evaluator-world",
-                                              daemon=True)
-        self._world_thread.start()
+        self.rt, self.run, self.info, self.labels, self.world, self.log = rt, run, info, labels, world, log
+        self.samples = world.matching_samples()
+        self.book = FixBook({s_to_ns(s.t) for s in self.samples})
         self.presence = Presence(labels, member_of=matcher_label)
         self.metrics_pub = rt.publisher(keys.metrics(run))
         self.status_pub = rt.publisher(keys.status(run, rt.service))
@@ -208,23 +194,6 @@ class Evaluation:
         self.truth_times: set[int] = set()  # every truth time handled: one that comes twice counts once
         self.rebuilt: dict | None = None
         self.wake = threading.Event()
-
-    def _build_world(self, world) -> None:
-        """``world``: a World, or a callable building it; then its samples, and the book keeps only their truth."""
-        try:
-            self.world = world() if callable(world) else world
-            self.samples = self.world.matching_samples()
-            self.book.keep_only({s_to_ns(s.t) for s in self.samples})
-            log_event(self.log, "world_built", samples=len(self.samples))
-        except BaseException as exc:  # raised again where the world is needed (write)
-            self._world_error = exc
-
-    def world_ready(self, timeout_s: float | None = None) -> bool:
-        """Wait for the world and its samples (True); raise what building it raised."""
-        self._world_thread.join(timeout_s)
-        if self._world_error is not None:
-            raise self._world_error
-        return self.samples is not None
 
     # -- zenoh callbacks
     def on_truth(self, msg: Truth | TruthBatch) -> None:
@@ -290,7 +259,7 @@ class Evaluation:
         rt.subscribe(keys.control(run), self.on_control, expected=Control)
         self.token_sub = follow(rt.session, self.presence, self.on_presence)
         rt.announce()
-        log_event(self.log, "ready", run=run, matchers=",".join(self.labels))
+        log_event(self.log, "ready", run=run, matchers=",".join(self.labels), samples=len(self.samples))
 
     def rebuild(self, session: Path, flush_wait_s: float) -> None:
         """After a restart: take what the run's recording holds (nothing to take on a fresh start)."""
@@ -377,7 +346,6 @@ class Evaluation:
     def write(self, out: Path, wall_s: float) -> None:
         """Write the run folder and publish the ``done`` status naming the results file."""
         self.publish_pending()
-        self.world_ready()
         book = self.book
         bus = bus_section(self.rt, book, self.labels, wall_s, [s.t for s in self.samples], self.presence)
         if self.rebuilt is not None:
@@ -425,7 +393,7 @@ def main(argv: list[str] | None = None) -> int:
         labels = [m for m in args.matchers.split(",") if m] if args.matchers else list(info.matchers)
         config = scenario_from_run_info(info)
         rt.run_clock = run_clock_of(info)
-        evaluation = Evaluation(rt, args.run, info, labels, functools.partial(build_world, config, info.seed), log)
+        evaluation = Evaluation(rt, args.run, info, labels, build_world(config, info.seed), log)
         evaluation.start()
         if args.session:
             evaluation.rebuild(Path(args.session), REBUILD_FLUSH_WAIT_S)
