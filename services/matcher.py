@@ -6,7 +6,7 @@ every scale and its suitability from the map service
 (``services.runtime.map_client``), builds the matcher exactly as the offline runner
 does (``services.runtime.matching.build_matcher``) and steps it with the run's
 matching samples as the source publishes them on ``gravnav/<run>/sample`` (formed
-by the offline runner's sampler, wire contract v3:
+by the offline runner's sampler, since wire contract v3:
 ``services.runtime.sample_feed``), so its fixes are bit-identical to ``gravnav
 experiment`` for the same stream; it reads none of the raw ``ins`` / ``gravity``
 epochs (28 800 of each in an 8-h run at 1 Hz; one sample a minute). Messages are

@@ -2,7 +2,7 @@
 
 The run's source forms every matching sample with the sampler of the offline runner
 (``gravnav.sampling.MatchingSampler``, ALGORITHM.md §1, §5) and publishes it on
-``gravnav/<run>/sample`` with the belief INS error model's matrices (wire contract
+``gravnav/<run>/sample`` with the belief INS error model's matrices (since wire contract
 v3), so a built-in matcher consumes the samples instead of forming them again from
 every raw epoch: :func:`library_sample` gives back, bit for bit, the
 ``MatchingSample`` the offline runner feeds the same matcher.
