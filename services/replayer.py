@@ -63,7 +63,7 @@ from services.runtime.stream_source import (
     payload_fields,
     publish_messages,
 )
-from services.runtime.resume import end_again_for_latecomers, skip_published, start_or_resume
+from services.runtime.resume import end_again_for_latecomers, message_t, skip_published, start_or_resume
 
 SERVICE = "replayer"
 
@@ -102,13 +102,13 @@ class Recording:
         return out
 
 
-#: Order of the kinds within one epoch of a source's stream (a sample follows the epoch that completes it).
+#: Order of the kinds within one epoch of a source's stream (a sample, 3, follows the epoch that completes it).
 _EPOCH_ORDER = {"truth": 0, "ins": 1, "gravity": 2}
 
 
 def _stream_order(item: tuple[str, dict]) -> tuple[int, int]:
     kind, payload = item
-    return (int(payload["end_t_ns"]), 3) if kind == "sample" else (int(payload["t_ns"]), _EPOCH_ORDER[kind])
+    return message_t(kind, payload), _EPOCH_ORDER.get(kind, 3)
 
 
 def _decoded(rt: ServiceRuntime, recording: Recording) -> Iterator[tuple[str, dict]]:

@@ -37,15 +37,8 @@ from pathlib import Path
 import numpy as np
 
 from gravnav.maps.grid import GravityMap
-from gravnav.maps.suitability import SuitabilityConfig
+from gravnav.maps.suitability import SuitabilityConfig, lazy_ndimage
 from gravnav.maps.suitability import suitability as compute_suitability
-
-
-def _ndimage():
-    """``scipy.ndimage``, imported on first use (a process that only reads maps never pays for it)."""
-    from scipy import ndimage
-
-    return ndimage
 
 
 def _normalized_lowpass(values: np.ndarray, smooth) -> np.ndarray:
@@ -81,7 +74,7 @@ def lowpass_map(values: np.ndarray, sigma_cells: float) -> np.ndarray:
         raise ValueError(f"sigma_cells must be >= 0 [cells], got {sigma_cells!r}")
     if sigma_cells == 0:
         return v.copy()
-    return _normalized_lowpass(v, lambda a: _ndimage().gaussian_filter(a, float(sigma_cells), mode="nearest"))
+    return _normalized_lowpass(v, lambda a: lazy_ndimage().gaussian_filter(a, float(sigma_cells), mode="nearest"))
 
 
 def lowpass_sequence(z: np.ndarray, sigma_samples: float, *, axis: int = -1) -> np.ndarray:
@@ -108,7 +101,7 @@ def lowpass_sequence(z: np.ndarray, sigma_samples: float, *, axis: int = -1) -> 
     if sigma_samples == 0 or z.size == 0:
         return z.copy()
     return _normalized_lowpass(
-        z, lambda a: _ndimage().gaussian_filter1d(a, float(sigma_samples), axis=axis, mode="nearest")
+        z, lambda a: lazy_ndimage().gaussian_filter1d(a, float(sigma_samples), axis=axis, mode="nearest")
     )
 
 

@@ -76,7 +76,7 @@ import numpy as np
 
 from gravnav.maps.grid import GravityMap
 
-def _ndimage():
+def lazy_ndimage():
     """``scipy.ndimage``, imported on first use (a process that only reads maps never pays for it)."""
     from scipy import ndimage
 
@@ -205,7 +205,7 @@ def _gradient_axis(v: np.ndarray, h: float, axis: int) -> np.ndarray:
 
 def _box(a: np.ndarray, w: int) -> np.ndarray:
     """Mean over the ``w x w`` window, zero outside the grid."""
-    return _ndimage().uniform_filter(a, size=w, mode="constant", cval=0.0)
+    return lazy_ndimage().uniform_filter(a, size=w, mode="constant", cval=0.0)
 
 
 def _tail(k: int) -> slice:

@@ -106,7 +106,8 @@ def end_again_for_latecomers(rt, credits, control, detail: dict, listener, log) 
     return sent
 
 
-def _message_t(kind: str, payload: dict) -> int:
+def message_t(kind: str, payload: dict) -> int:
+    """The stream time of a source message [ns]: a sample's ``end_t_ns`` (it follows that epoch), else ``t_ns``."""
     return int(payload["end_t_ns"] if kind == "sample" else payload["t_ns"])
 
 
@@ -121,7 +122,7 @@ def skip_published(messages: Iterable[tuple[str, dict]], after_t_ns: int | None,
     if after_t_ns is None:
         return skipped, it
     for kind, payload in it:
-        if _message_t(kind, payload) > after_t_ns:
+        if message_t(kind, payload) > after_t_ns:
             it = itertools.chain([(kind, payload)], it)
             break
         skipped[kind] = skipped.get(kind, 0) + 1

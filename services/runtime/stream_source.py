@@ -229,8 +229,8 @@ class _Stream:
                  credits=None, counts_before: dict | None = None):
         self.rt, self.run, self.pubs, self.log = rt, run, pubs, log
         self.credits = credits  # paced (Credits.paced), it only waits for a held consumer's restart
-        self.by_kind = {"truth": pubs.truth, "ins": pubs.ins, "gravity": pubs.gravity, "sample": pubs.sample,
-                        "truth_batch": pubs.truth, "ins_batch": pubs.ins, "gravity_batch": pubs.gravity}
+        raw = {"truth": pubs.truth, "ins": pubs.ins, "gravity": pubs.gravity, "sample": pubs.sample}
+        self.by_kind = {**raw, **{batch: raw[kind] for batch, kind in RAW_KIND.items()}}  # a batch: its kind's key
         self.pacing = _Pacing(realtime)
         self.resume_timeout_s = resume_timeout_s
         self.n = {kind: int((counts_before or {}).get(kind, 0)) for kind in STREAM_TYPES}  # a resumed stream's too
