@@ -9,7 +9,7 @@ TEST_STAMP := $(VENV)/.installed-test
 # `.venv/bin/pip freeze --exclude-editable > constraints.txt` after changing pyproject.toml
 CONSTRAINTS := constraints.txt
 
-.PHONY: bench test bench-perf data clean
+.PHONY: bench test bench-perf data bytecode clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -27,13 +27,19 @@ $(TEST_STAMP): pyproject.toml $(CONSTRAINTS) | $(BIN)/python
 data: $(STAMP)
 	$(BIN)/gravnav data fetch --quiet
 
-bench: $(STAMP) data
+# the project's bytecode, compiled once (incremental: only changed modules): an editable install gets none,
+# and with PYTHONDONTWRITEBYTECODE set every process of the bench would compile every module again
+# (measured: 0.3-0.4 s of CPU per process, thirteen processes)
+bytecode: $(STAMP)
+	$(BIN)/python -m compileall -q -j 0 gravnav messages services benchmarks > /dev/null
+
+bench: $(STAMP) data bytecode
 	$(BIN)/gravnav bench
 
-test: $(TEST_STAMP) data
+test: $(TEST_STAMP) data bytecode
 	$(BIN)/python -m pytest -q
 
-bench-perf: $(TEST_STAMP)
+bench-perf: $(TEST_STAMP) bytecode
 	$(BIN)/python -m benchmarks.run_all
 
 clean:

@@ -186,3 +186,18 @@ def test_services_convert_times_with_the_library_conventions():
             if isinstance(node, ast.Constant) and type(node.value) in (int, float) and node.value == 1e9:
                 raw.append(f"{f.relative_to(ROOT)}:{node.lineno}")
     assert raw == []
+
+
+def test_a_matcher_process_imports_no_scipy_module_it_does_not_use():
+    """Start-up weight: a matcher's imports (process module, map client, run context, registry, scenario) pull in
+    neither scipy.linalg (the INS model's ``expm``, used only to simulate) nor scipy.ndimage (only map building):
+    twelve processes on a small host each paid ~0.6 s of CPU for them (measured 0.91 -> 0.29 s of imports)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, services.matcher, services.runtime.map_client, services.runtime.run_context, "
+            "gravnav.matchers.registry, gravnav.scenario.world; "
+            "print(sorted(m for m in sys.modules if m in ('scipy.linalg', 'scipy.ndimage', 'scipy.stats', 'xarray', "
+            "'matplotlib')))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout

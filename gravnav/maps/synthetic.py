@@ -42,9 +42,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy import ndimage
 
 from gravnav.maps.grid import GravityMap
+from gravnav.maps.suitability import lazy_ndimage
 
 #: Gaussian kernel radius used by scipy's gaussian_filter [sigmas].
 _TRUNCATE = 4.0
@@ -96,7 +96,7 @@ def correlated_noise(rng: np.random.Generator, shape: tuple[int, int], sigma_cel
     px = int(math.ceil(_TRUNCATE * sx)) + 1 if sx > 0 else 0
     white = rng.standard_normal((ny + 2 * py, nx + 2 * px))
     if sy > 0 or sx > 0:
-        white = ndimage.gaussian_filter(white, (sy, sx), mode="constant", truncate=_TRUNCATE)
+        white = lazy_ndimage().gaussian_filter(white, (sy, sx), mode="constant", truncate=_TRUNCATE)
     e = white[py : py + ny, px : px + nx]
     e = e - e.mean()
     std = e.std()

@@ -97,7 +97,6 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from scipy.linalg import expm
 
 from gravnav.conventions import (
     EARTH_RADIUS,
@@ -343,6 +342,8 @@ class InsErrorModel:
         return self._Qc.copy()
 
     def _discretize_nav_uncached(self, dt: float):
+        from scipy.linalg import expm  # on first use: a process that only reads INS configs never pays for scipy.linalg
+
         n = N_STATES
         M = np.zeros((2 * n, 2 * n))
         M[:n, :n] = -self._F_nav
