@@ -8,8 +8,9 @@ downtime, and the matchers not killed give exactly the offline fixes, all of the
 
 * map: the matchers hold their map;
 * recorder: the stream waits for its restart (a held consumer), the new one goes
-  on in ``session-1.mcap``, the cut segment is recovered, and both read as one
-  session; it loses at most the credit window (what it had not flushed);
+  on in ``session-1.mcap`` and gets again what the dead one had not flushed (the
+  source's resend), the cut segment is recovered, and both read as one session:
+  no epoch is lost;
 * evaluator: the restarted one rebuilds from the recording, results.json complete;
 * simulator: the restarted one resumes after the slowest consumer's epoch (the
   faster ones drop what comes twice): nothing is lost;
@@ -164,9 +165,11 @@ def _recorder(out, results, tracks, offline, lost) -> None:
     ins = [t // 1_000_000_000 for kind, data in Recording(out / "session.mcap").items if kind in ("ins", "ins_batch")
            for t in (decode(data).t_ns if kind == "ins_batch" else (decode(data).t_ns,))]
     assert len(set(ins)) == 3601 - lost[0] and ins == sorted(ins)
-    # the stream waited for the new recorder: what is lost is what the dead one had not flushed, within the window
-    assert 0 < lost[0] <= CREDIT_WINDOW_EPOCHS, lost
-    assert results["bus"]["end_of_stream"]["credit_holds"] == 1
+    # the stream waited for the new recorder and published again what the dead one had not flushed: nothing lost
+    eos = results["bus"]["end_of_stream"]
+    assert lost[0] == 0, lost
+    assert eos["credit_holds"] == 1 and eos["resends"] == 1 and eos["resend_incomplete"] == 0, eos
+    assert 0 < eos["resent_messages"] <= 3 * (2 * CREDIT_WINDOW_EPOCHS // 60 + 2) + 8, eos  # batches of 60 + samples
 
 
 def _evaluator(out, results, tracks, offline, lost) -> None:

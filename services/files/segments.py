@@ -7,11 +7,14 @@ into a finished file (``services.files.mcap_tools.recover``). The segments of a
 session are the consecutive files ``<stem>-<n><suffix>`` after the first whose
 ``gravnav`` metadata names the same run id; :func:`iter_recorded` reads them as one
 session in log-time order, which ``gravnav replay``, ``gravnav mcap info`` and the
-evaluator's rebuild use.
+evaluator's rebuild use. A message in two segments (the source publishes again, as
+they were, the messages a restarted recorder may lack: ``services.runtime.resend``)
+is read once, where it was first recorded.
 """
 
 from __future__ import annotations
 
+import hashlib
 import heapq
 import os
 from pathlib import Path
@@ -93,4 +96,14 @@ def iter_recorded(first: str | os.PathLike, topics: Iterable[str] | None = None,
     topics = None if topics is None else list(topics)
     kinds = None if kinds is None else list(kinds)
     parts = [iter_session(p, topics, kinds=kinds) for p in session_segments(first)]
-    return heapq.merge(*parts, key=lambda m: m.log_time_ns) if len(parts) > 1 else parts[0]
+    return _once(heapq.merge(*parts, key=lambda m: m.log_time_ns)) if len(parts) > 1 else parts[0]
+
+
+def _once(messages: Iterator[SessionMessage]) -> Iterator[SessionMessage]:
+    """``messages`` without the repeats of one already read (same topic, same bytes)."""
+    seen: set[tuple[str, bytes]] = set()
+    for m in messages:
+        key = (m.topic, hashlib.blake2b(m.payload, digest_size=16).digest())
+        if key not in seen:
+            seen.add(key)
+            yield m

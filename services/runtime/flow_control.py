@@ -22,8 +22,10 @@ epoch more than ``window`` epochs ahead of the slowest *gating* consumer:
 * except a consumer of a *held* service (:attr:`Credits.hold`: the recorder, the
   run's record, named in the ``start`` control): gone, the stream waits for a new
   instance of its service (the bench restarts it), at most ``hold_s``, so its
-  restart loses only what it had not yet flushed (``consumer_awaited`` /
-  ``consumer_back`` in the log);
+  restart loses nothing: once the new instance reports, the source publishes again
+  what it published after the dead one's last report (:meth:`Credits.take_resend`,
+  :mod:`services.runtime.resend`; ``consumer_awaited`` / ``consumer_back`` /
+  ``resent`` in the log);
 * a consumer of the run's matching samples (a built-in matcher) reports the
   ``end_t_ns`` of the last sample it handled: one that has handled the last
   sample published never holds the stream back (:meth:`Credits.sample_published`),
@@ -140,13 +142,15 @@ class Credits:
         self.hold_s = float(hold_s)
         self.paced = False  # a paced stream: no window, only the wait for a held consumer's restart
         self._gone: dict[tuple[str, str], float] = {}  # held consumers gone, since when (monotonic) [s]
+        self._resent_for: set[tuple[str, str]] = set()  # gone held consumers whose successor had the resend
         self.cv = threading.Condition()
         self.progress: dict[tuple[str, str], Progress] = {}
         self.gating: set[tuple[str, str]] = set()
         self.published: collections.deque[int] = collections.deque(maxlen=self.window)  # t_ns of the last W epochs
         self.last_sample_end: int | None = None  # end_t_ns of the last sample published
         self.stats = {"credit_waits": 0, "credit_wait_s": 0.0, "credit_stalls": 0, "credit_joins": 0,
-                      "credit_leaves": 0, "credit_holds": 0, "credit_hold_s": 0.0}
+                      "credit_leaves": 0, "credit_holds": 0, "credit_hold_s": 0.0, "resends": 0, "resent_messages": 0,
+                      "resend_incomplete": 0}
         self.held_by: collections.Counter[str] = collections.Counter()  # service -> time it held the source [s]
         self.presence = Presence()
         rt.subscribe(keys.progress_all(run), self._on_progress, expected=Progress)
@@ -222,12 +226,41 @@ class Credits:
             log_event(self.log, "consumer_awaited", logging.WARNING, service=service, instance=member[1],
                       hold_s=self.hold_s)
         waited = now - self._gone[member]
-        if self.presence.live_instances(service) or waited > self.hold_s:
+        # back = a live instance that has reported (it is subscribed: the resend reaches it)
+        back = any((service, other) in self.progress for other in self.presence.live_instances(service))
+        if back or waited > self.hold_s:
             self.stats["credit_hold_s"] += waited
-            log_event(self.log, "consumer_back" if self.presence.live_instances(service) else "consumer_not_back",
-                      service=service, waited_s=round(waited, 3))
+            log_event(self.log, "consumer_back" if back else "consumer_not_back", service=service,
+                      waited_s=round(waited, 3))
             return False  # a new instance joins like a newcomer
         return True
+
+    def take_resend(self) -> list[tuple[str, str, int]]:
+        """Gone instances of a held service that a live successor has replaced, each once: ``(service, instance,
+        t_ns)`` with the last epoch it reported handled (-1: none) [ns]; the source publishes again what came after."""
+        if not self.hold:
+            return []
+        out = []
+        with self.cv:
+            for member, p in self.progress.items():
+                service, instance = member
+                if service not in self.hold or member in self._resent_for:
+                    continue
+                live = self.presence.live_instances(service)
+                if (self.presence.is_known(service, instance) and instance not in live
+                        and any((service, other) in self.progress for other in live)):
+                    self._resent_for.add(member)
+                    out.append((service, instance, int(p.t_ns)))
+        return out
+
+    def resent(self, service: str, instance: str, after_t_ns: int, messages: int, complete: bool) -> None:
+        """The source published ``messages`` again for the successor of ``service``/``instance``."""
+        with self.cv:
+            self.stats["resends"] += 1
+            self.stats["resent_messages"] += int(messages)
+            self.stats["resend_incomplete"] += 0 if complete else 1
+        log_event(self.log, "resent" if complete else "resent_incomplete", logging.INFO if complete else logging.WARNING,
+                  service=service, instance=instance, after_t_ns=after_t_ns, messages=messages)
 
     def before_epoch(self, t_ns: int) -> None:
         """Block until publishing the epoch of ``t_ns`` keeps every gating consumer within the window."""

@@ -49,7 +49,9 @@ from messages import keys
 from messages.types import (Control, GravityBatch, GravitySample, InsBatch, InsSolution, Message, RunInfo, Sample,
                             Truth, TruthBatch)
 from services.runtime.epoch_batches import RAW_KIND, batched
+from services.runtime.flow_control import CREDIT_WINDOW_EPOCHS
 from services.runtime.logs import log_event
+from services.runtime.resend import KEEP_WINDOWS, RecentMessages
 from services.runtime.service import BusPublisher, ServiceRuntime
 
 #: Message type of each stream kind a source publishes.
@@ -237,6 +239,18 @@ class _Stream:
         self.pauses = 0
         self.t0 = time.perf_counter()
         self.had_subscribers = all(p.has_subscribers() for p in pubs.sensors())
+        # what a restarted recorder gets again (services.runtime.resend)
+        self.recent = RecentMessages(KEEP_WINDOWS * (credits.window if credits is not None else CREDIT_WINDOW_EPOCHS))
+
+    def _resend(self) -> None:
+        """Publish again, as they were, the kept messages a held consumer's new instance lacks."""
+        if self.credits is None:
+            return
+        for service, instance, after_t_ns in self.credits.take_resend():
+            kept, complete = self.recent.after(after_t_ns)
+            for k in kept:
+                k.publisher.put(k.message)
+            self.credits.resent(service, instance, after_t_ns, len(kept), complete)
 
     def _wait_for_link(self) -> None:
         # every subscriber is gone at once: this source's own link dropped (zenoh closes a link whose BLOCK
@@ -276,7 +290,9 @@ class _Stream:
             msg = self.rt.stamper.make_numbered(cls, fields.pop("seq"), **fields)
         else:
             msg = self.rt.stamper.make(cls, **payload)
+        self._resend()  # after the waits: a held consumer that came back during them gets its resend first
         self.by_kind[kind].put(msg)
+        self.recent.add(times[-1], self.by_kind[kind], msg, ins_times=times if ins else ())
         if kind == "sample" and self.credits is not None:
             self.credits.sample_published(int(payload["end_t_ns"]))  # its consumers are then up to date
         before = self.n["ins"]
@@ -290,6 +306,7 @@ class _Stream:
 
     def end(self, stopped: bool) -> dict:
         """Publish ``end_of_stream`` (after waiting for its subscribers) and return its detail."""
+        self._resend()
         last = self.rt.stamper.last_seq()
         detail = {"epochs": self.n["ins"], **{k: last.get(k, -1) for k in ("ins", "gravity", "truth", "sample", *RAW_KIND)}}
         if stopped:
