@@ -2,8 +2,11 @@
 
 It fetches the run description, rebuilds the run's world for the accuracy bound
 (the PCRLB needs the true track's gradients and the INS model; the world is
-deterministic in config and seed), and then listens to ``truth``, every
-``fix/<matcher>``, the services' ``status`` and ``control``. Each fix is scored at
+deterministic in config and seed) without its sensors, and then listens to
+``truth``, the source's matching ``sample`` messages (scored and bounded as they
+were published: ``services.runtime.sample_feed.library_sample`` gives them back
+bit for bit; should any be missing, it forms them itself from the whole world),
+every ``fix/<matcher>``, the services' ``status`` and ``control``. Each fix is scored at
 once against the truth of the same ``t_ns`` and a ``metrics`` message goes out
 (the live table). When every expected matcher has said ``done`` and delivered
 its fixes (or ``--finish-timeout`` passes after ``end_of_stream``), it writes into
@@ -49,13 +52,13 @@ from pathlib import Path
 
 import numpy as np
 
-from gravnav.conventions import s_to_ns
 from messages import keys
 from messages.codec import DecodeError, decode
-from messages.types import Control, Fix, Metrics, ServiceStatus, Truth, TruthBatch
+from messages.types import Control, Fix, Metrics, Sample, ServiceStatus, Truth, TruthBatch
 from services.runtime.flow_control import PROGRESS_EVERY_EPOCHS, ProgressReporter
 from services.runtime.logs import log_event, setup_logging
 from services.runtime.presence import Presence, follow
+from services.runtime.sample_feed import library_sample
 from services.runtime.scoring import latency_ms, outages, write_run
 from services.runtime.service import REJECTIONS, ServiceRuntime
 from services.runtime.zenoh_config import add_zenoh_args, zenoh_config_from_args
@@ -85,8 +88,9 @@ def announced_truth_epochs(detail: dict) -> int:
 class FixBook:
     """Thread-safe store of the truth stream and every matcher's fixes of one run.
 
-    Only the truth at the run's matching-sample times (``sample_t_ns``) is kept, so the
-    store grows with the fixes, not with the 1 Hz stream.
+    With ``sample_t_ns`` only the truth at those times (the run's matching samples) is
+    kept, so the store grows with the fixes, not with the 1 Hz stream; without, every
+    epoch's (the bus evaluator: its samples come with the stream).
     """
 
     def __init__(self, sample_t_ns: set[int] | None = None):
@@ -109,6 +113,8 @@ class FixBook:
             if self.sample_t_ns is not None and t_ns not in self.sample_t_ns:
                 return []
             self.truth[t_ns] = position
+            if not any(self.pending.values()):
+                return []
             ready = []
             for label, fixes in self.pending.items():
                 keep = []
@@ -181,8 +187,9 @@ class Evaluation:
 
     def __init__(self, rt: ServiceRuntime, run: str, info, labels: list[str], world, log: logging.Logger):
         self.rt, self.run, self.info, self.labels, self.world, self.log = rt, run, info, labels, world, log
-        self.samples = world.matching_samples()
-        self.book = FixBook({s_to_ns(s.t) for s in self.samples})
+        self.bus_samples: dict[int, object] = {}  # k -> the library sample of the source's sample k
+        self.samples: list = []  # the run's samples, once complete (self.run_samples)
+        self.book = FixBook()
         self.presence = Presence(labels, member_of=matcher_label)
         self.metrics_pub = rt.publisher(keys.metrics(run))
         self.status_pub = rt.publisher(keys.status(run, rt.service))
@@ -211,6 +218,26 @@ class Evaluation:
         self.last_truth = time.monotonic()
         if self.truth_seen[0] // PROGRESS_EVERY_EPOCHS > before // PROGRESS_EVERY_EPOCHS:
             self.wake.set()  # the main thread reports the progress (never a put from a callback)
+
+    def on_sample(self, msg: Sample) -> None:
+        """One of the source's matching samples (one that comes twice counts once)."""
+        with self.book.lock:
+            if msg.k not in self.bus_samples:
+                self.bus_samples[int(msg.k)] = library_sample(msg, int(msg.k))
+
+    def run_samples(self) -> list:
+        """The run's matching samples in order: the source's, all of them; else formed here from the whole world."""
+        eos = self.book.eos.detail if self.book.eos is not None else {}
+        n = int(eos.get("sample", -1)) + 1
+        with self.book.lock:
+            have = dict(self.bus_samples)
+        if n > 0 and all(k in have for k in range(n)) and len(have) == n:
+            return [have[k] for k in range(n)]
+        from gravnav.scenario.world import build_world
+
+        log_event(self.log, "samples_formed_here", logging.WARNING, announced=n, received=len(have))
+        self.world = build_world(self.world.config, self.world.seed)
+        return self.world.matching_samples()
 
     def last_activity(self) -> float:
         """Monotonic time of the last fix or truth handled [s]."""
@@ -252,6 +279,7 @@ class Evaluation:
         """Declare the subscribers and the liveliness follower, then announce: ready."""
         rt, run = self.rt, self.run
         rt.subscribe(keys.truth(run), self.on_truth, expected=(Truth, TruthBatch), publishers=frozenset({self.info.publisher}))
+        rt.subscribe(keys.sample(run), self.on_sample, expected=Sample, publishers=frozenset({self.info.publisher}))
         rt.subscribe(keys.fix_all(run), self.on_fix, expected=Fix)
         for label in self.labels:
             rt.subscribe(keys.status(run, keys.matcher_service(label)), functools.partial(self.on_status, label),
@@ -259,13 +287,13 @@ class Evaluation:
         rt.subscribe(keys.control(run), self.on_control, expected=Control)
         self.token_sub = follow(rt.session, self.presence, self.on_presence)
         rt.announce()
-        log_event(self.log, "ready", run=run, matchers=",".join(self.labels), samples=len(self.samples))
+        log_event(self.log, "ready", run=run, matchers=",".join(self.labels))
 
     def rebuild(self, session: Path, flush_wait_s: float) -> None:
         """After a restart: take what the run's recording holds (nothing to take on a fresh start)."""
         from services.files.segments import recorded_run_id, scan_recorded
 
-        kinds = ("truth", "truth_batch", "fix", "status", "control")
+        kinds = ("truth", "truth_batch", "sample", "fix", "status", "control")
         if recorded_run_id(session) != self.run or next(scan_recorded(session, ("truth", "truth_batch")), None) is None:
             return  # a fresh start: the stream has not begun
         self.rt.wait_stop(flush_wait_s)  # what came before our subscribers is in the file after the recorder's flush
@@ -287,6 +315,8 @@ class Evaluation:
         """Hand a recorded message to the handler a live one of its key goes to; False when it is not one of ours."""
         if isinstance(msg, (Truth, TruthBatch)) and msg.publisher == self.info.publisher:
             self.on_truth(msg)
+        elif isinstance(msg, Sample) and msg.publisher == self.info.publisher:
+            self.on_sample(msg)
         elif isinstance(msg, Fix) and topic.startswith(keys.fix_all(self.run)[:-1]):
             self.on_fix(msg)
         elif isinstance(msg, ServiceStatus) and keys.matcher_label(msg.service) in self.labels \
@@ -324,6 +354,9 @@ class Evaluation:
                     return False
             if book.eos is None:
                 return False
+            samples_due = int(book.eos.detail.get("sample", -1)) + 1  # like the truth, samples can trail the control
+            if len(self.bus_samples) < samples_due:
+                return False
         return self.truth_seen[0] >= announced_truth_epochs(book.eos.detail)
 
     def wait_complete(self, finish_timeout_s: float) -> bool:
@@ -346,6 +379,7 @@ class Evaluation:
     def write(self, out: Path, wall_s: float) -> None:
         """Write the run folder and publish the ``done`` status naming the results file."""
         self.publish_pending()
+        self.samples = self.run_samples()
         book = self.book
         bus = bus_section(self.rt, book, self.labels, wall_s, [s.t for s in self.samples], self.presence)
         if self.rebuilt is not None:
@@ -393,7 +427,7 @@ def main(argv: list[str] | None = None) -> int:
         labels = [m for m in args.matchers.split(",") if m] if args.matchers else list(info.matchers)
         config = scenario_from_run_info(info)
         rt.run_clock = run_clock_of(info)
-        evaluation = Evaluation(rt, args.run, info, labels, build_world(config, info.seed), log)
+        evaluation = Evaluation(rt, args.run, info, labels, build_world(config, info.seed, sensors=False), log)
         evaluation.start()
         if args.session:
             evaluation.rebuild(Path(args.session), REBUILD_FLUSH_WAIT_S)

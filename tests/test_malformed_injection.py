@@ -96,13 +96,13 @@ def test_services_drop_and_count_every_injected_payload(injected_run):
     seen = {label: m["dropped_malformed_by_matcher"] for label, m in bus["matchers"].items()}
     evaluator = bus["evaluator"]["dropped_malformed"]
     print(f"\ninjected: {injected}; dropped per matcher (sample key): {seen}; "
-          f"dropped by evaluator (truth key): {evaluator}; streaming took {results['bench']['stream_s']} s")
+          f"dropped by evaluator (truth and sample keys): {evaluator}; streaming took {results['bench']['stream_s']} s")
     assert sensor > 0 and injected["truth"] > 0
     for label in MATCHERS:
         assert seen[label] == sensor, label
         assert bus["matchers"][label]["matcher_status"] == "done", label
         assert bus["matchers"][label]["sensor_gaps_seen_by_matcher"] == 0, label
-    assert evaluator == injected["truth"]
+    assert evaluator == injected["truth"] + injected["sample"]  # it takes the source's samples too
     assert sum(s["gaps"] for s in bus["streams"]) == 0
 
 

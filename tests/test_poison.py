@@ -175,9 +175,12 @@ def test_every_refused_message_is_counted_where_it_was_refused(poisoned_run):
     expect_matcher = {"ignored_foreign": sent["sample/ignored_foreign"] + sent["control/ignored_foreign"],
                       "rejected_time": sent["sample/rejected_time"],
                       "dropped_nonfinite": sent["sample/dropped_nonfinite"]}
-    expect_evaluator = {"ignored_foreign": sent["truth/ignored_foreign"] + sent["control/ignored_foreign"],
-                        "rejected_time": sent["truth/rejected_time"],
-                        "dropped_nonfinite": sent["truth/dropped_nonfinite"] + sent["fix/dropped_nonfinite"]}
+    # the evaluator reads the truth and the source's samples (and control, fixes)
+    expect_evaluator = {"ignored_foreign": sent["truth/ignored_foreign"] + sent["sample/ignored_foreign"]
+                        + sent["control/ignored_foreign"],
+                        "rejected_time": sent["truth/rejected_time"] + sent["sample/rejected_time"],
+                        "dropped_nonfinite": sent["truth/dropped_nonfinite"] + sent["sample/dropped_nonfinite"]
+                        + sent["fix/dropped_nonfinite"]}
     print(f"\nsent {sent}")
     for label in [*MATCHERS, "broken"]:
         row = bus["matchers"][label]

@@ -102,3 +102,14 @@ def test_track_off_the_map_is_a_named_error():
     cfg = load_scenario("strong", {"trajectory": {"start": [1.0e6, 0.0]}})
     with pytest.raises(ConfigError, match="trajectory"):
         build_world(cfg, 0)
+
+
+def test_a_world_without_its_sensors_has_the_same_maps_truth_and_track(paper_short):
+    full, bare = build_world(paper_short, 3), build_world(paper_short, 3, sensors=False)
+    assert bare.ins is None and bare.z is None
+    np.testing.assert_array_equal(bare.truth.values, full.truth.values)
+    np.testing.assert_array_equal(bare.reference.values, full.reference.values)
+    np.testing.assert_array_equal(bare.trajectory.p, full.trajectory.p)
+    np.testing.assert_array_equal(bare.trajectory.t, full.trajectory.t)
+    with pytest.raises(ValueError, match="without its sensors"):
+        bare.matching_samples()

@@ -140,11 +140,13 @@ class World:
         the real field has no separate model.
     trajectory : Trajectory
         The true track.
-    ins : InsSolution
-        The INS indicated track, velocity and propagated covariance.
-    z : ndarray, shape (K,)
+    ins : InsSolution or None
+        The INS indicated track, velocity and propagated covariance; None in a
+        world built without its sensors (``build_world(..., sensors=False)``).
+    z : ndarray, shape (K,), or None
         Gravimeter readings at the raw rate [mGal]; NaN when there is none
-        (off the map, or between the records of a measured track).
+        (off the map, or between the records of a measured track); None without
+        the sensors.
     track : ShipTrack or None
         The (cleaned, sliced) ship track a cruise scenario navigates (after any
         calibration leg), else None.
@@ -155,8 +157,8 @@ class World:
     maps: MultiScaleMap
     truth: GravityMap
     trajectory: Trajectory
-    ins: InsSolution
-    z: np.ndarray
+    ins: InsSolution | None
+    z: np.ndarray | None
     track: ShipTrack | None = None
 
     @property
@@ -166,6 +168,8 @@ class World:
     def raw_epochs(self) -> Iterator[RawEpoch]:
         """The 1 Hz sensor stream in time order."""
         ins = self.ins
+        if ins is None or self.z is None:
+            raise ValueError("this world was built without its sensors (build_world(..., sensors=False))")
         for i in range(len(ins.t)):
             yield RawEpoch(t=float(ins.t[i]), p_ins=ins.p_ins[i], v_ins=ins.v_ins[i], P_ins=ins.P_ins[i], z=float(self.z[i]))
 
@@ -193,8 +197,13 @@ class World:
         return self.trajectory.p[idx]
 
 
-def build_world(config: ScenarioConfig, seed: int) -> World:
-    """Build the seeded world of ``config`` (deterministic in ``seed``); ``World.config`` is the resolved config."""
+def build_world(config: ScenarioConfig, seed: int, *, sensors: bool = True) -> World:
+    """Build the seeded world of ``config`` (deterministic in ``seed``); ``World.config`` is the resolved config.
+
+    ``sensors=False`` leaves out the INS and the gravimeter (``ins`` and ``z`` None; maps, truth field and
+    trajectory are the same to the bit, each has its own seed stream): what scoring and the bound need when the
+    matching samples come from the run's source (the bus evaluator).
+    """
     config = resolve_cruise(config)
     maps = reference_maps(config.map)
     ref = maps.finest
@@ -213,6 +222,9 @@ def build_world(config: ScenarioConfig, seed: int) -> World:
             correlation_m=w.map_error_correlation_m,
             datum_offset_mgal=w.datum_offset_mgal,
         )
+    if not sensors:
+        return World(config=config, seed=int(seed), maps=maps, truth=truth, trajectory=traj, ins=None, z=None,
+                     track=track)
     world_ins = InsErrorModel(config.ins, latitude_of(ref))
     ins = simulate_ins(traj, world_ins, np.random.default_rng(ss_ins))
     if measured:

@@ -1,0 +1,86 @@
+"""The bus evaluator takes the source's matching samples (bit for bit the offline ones) and forms them itself only
+when some are missing."""
+
+import logging
+
+import numpy as np
+import pytest
+
+from gravnav.conventions import s_to_ns
+from gravnav.scenario.config import load_scenario
+from gravnav.scenario.world import build_world
+from messages.codec import decode, encode
+from messages.sequence import Stamper
+from messages.types import Control, Sample
+from services.evaluator import Evaluation
+from services.runtime.world_source import sample_fields
+
+
+class _Publisher:
+    def put(self, msg) -> None:
+        pass
+
+
+class _Runtime:
+    """What an Evaluation needs of its runtime, without a bus."""
+
+    service, instance = "evaluator", "evaluator-test"
+
+    def __init__(self):
+        self.stamper = Stamper(run_id="run", publisher=self.instance)
+
+    def publisher(self, key, **kwargs):
+        return _Publisher()
+
+
+@pytest.fixture(scope="module")
+def world():
+    return build_world(load_scenario("paper-sim", {"trajectory": {"duration_h": 1.0}}), 5)
+
+
+def _evaluation(world) -> Evaluation:
+    info = type("Info", (), {"publisher": "source-1"})()
+    return Evaluation(_Runtime(), "run", info, ["ins"], build_world(world.config, world.seed, sensors=False),
+                      logging.getLogger("test"))
+
+
+def _bus_samples(world) -> list[Sample]:
+    """The world's samples as the source publishes them (encoded and decoded: what arrives)."""
+    stamper = Stamper(run_id="run", publisher="source-1")
+    out = []
+    for s in world.matching_samples():
+        out.append(decode(encode(stamper.make(Sample, **sample_fields(s, s_to_ns(s.t))))))
+    return out
+
+
+def _end_of_stream(n_samples: int) -> Control:
+    return Stamper(run_id="run", publisher="source-1").make(Control, command="end_of_stream",
+                                                            detail={"sample": n_samples - 1})
+
+
+def test_the_source_samples_are_the_offline_ones_bit_for_bit(world):
+    ev, offline = _evaluation(world), world.matching_samples()
+    msgs = _bus_samples(world)
+    for m in msgs + msgs[:3]:  # a sample that comes twice counts once
+        ev.on_sample(m)
+    ev.book.eos = _end_of_stream(len(msgs))
+    got = ev.run_samples()
+    assert len(got) == len(offline) == len(msgs)
+    for a, b in zip(got, offline):
+        assert a.k == b.k and a.t == b.t and a.z == b.z and a.n_z == b.n_z and a.dt == b.dt and a.speed == b.speed
+        for name in ("p_ins", "delta_s", "P_ins", "Q_step", "Phi_ins", "Q_ins", "P_ins_full"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert ev.world.ins is None  # the sensors were never simulated
+
+
+def test_a_missing_sample_makes_it_form_them_from_the_whole_world(world, caplog):
+    ev, offline = _evaluation(world), world.matching_samples()
+    msgs = _bus_samples(world)
+    for m in msgs[:10] + msgs[11:]:
+        ev.on_sample(m)
+    ev.book.eos = _end_of_stream(len(msgs))
+    with caplog.at_level(logging.WARNING):
+        got = ev.run_samples()
+    assert "samples_formed_here" in caplog.text
+    assert [s.k for s in got] == [s.k for s in offline] and ev.world.ins is not None
+    np.testing.assert_array_equal(np.array([s.p_ins for s in got]), np.array([s.p_ins for s in offline]))
