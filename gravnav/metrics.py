@@ -33,7 +33,6 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-from scipy import stats
 
 #: chi-square quantile with 2 degrees of freedom at 0.95: -2 ln(0.05) [-].
 CHI2_2_95 = -2.0 * math.log(0.05)
@@ -205,6 +204,8 @@ def monte_carlo_summary(values) -> dict:
     if n == 1:
         return {"mean": mean, "std": _NAN, "ci95_low": _NAN, "ci95_high": _NAN, "n": 1}
     std = float(np.std(v, ddof=1))
+    from scipy import stats  # on first use: a one-seed run (the bench, its launcher) never pays for scipy.stats
+
     half = float(stats.t.ppf(0.975, n - 1)) * std / math.sqrt(n)
     return {"mean": mean, "std": std, "ci95_low": mean - half, "ci95_high": mean + half, "n": n}
 

@@ -201,3 +201,16 @@ def test_a_matcher_process_imports_no_scipy_module_it_does_not_use():
             "'matplotlib')))")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_the_bench_plan_is_made_without_scipy_stats(tmp_path):
+    """Everything the bench starts waits for its plan: the CLI, the scenario and the run id import no scipy.stats
+    (a 95% interval needs it, one seed has none; measured 0.7 s of the launcher's start before any child)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, services.cli; from services.bench_plan import simulated_plan; "
+            "simulated_plan('paper-sim', out=sys.argv[1], seed=0); print('scipy.stats' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path / "bench")], cwd=ROOT, capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "False", out.stdout + out.stderr
