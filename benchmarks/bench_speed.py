@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--matchers", default=",".join(DEFAULT_BENCH_MATCHERS))
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="scenario override (repeatable)")
-    ap.add_argument("--pairs", type=int, default=3, help="offline/bench pairs (median reported)")
+    ap.add_argument("--pairs", type=int, default=3, help="offline/bench pairs (median reported; 0: latency only)")
     ap.add_argument("--realtime", type=float, default=120.0, help="pace of the latency run (x real time)")
     ap.add_argument("--paced-set", action="append", default=[], metavar="FIELD=VALUE",
                     help="extra override of the latency run only, e.g. trajectory.duration_h=2")
@@ -132,10 +132,12 @@ def main(argv: list[str] | None = None) -> int:
     matchers = [m for m in args.matchers.split(",") if m]
     with tempfile.TemporaryDirectory() as tmp:
         out = {"preset": args.preset, "seed": args.seed, "matchers": matchers, "sets": args.set,
-               "cores": os.cpu_count(),
-               "ratio": ratio_pairs(args.preset, args.seed, matchers, args.set, args.pairs, Path(tmp))}
-        print(f"bench / offline: median ratio {out['ratio']['ratio_median']:.2f} (offline median "
-              f"{out['ratio']['offline_s_median']:.1f} s, bench median {out['ratio']['bench_s_median']:.1f} s)", flush=True)
+               "cores": os.cpu_count()}
+        if args.pairs > 0:  # --pairs 0: the latency run only
+            out["ratio"] = ratio_pairs(args.preset, args.seed, matchers, args.set, args.pairs, Path(tmp))
+            print(f"bench / offline: median ratio {out['ratio']['ratio_median']:.2f} (offline median "
+                  f"{out['ratio']['offline_s_median']:.1f} s, bench median {out['ratio']['bench_s_median']:.1f} s)",
+                  flush=True)
         if not args.skip_latency:
             out["latency"] = paced_latency(args.preset, args.seed, matchers, args.set + args.paced_set, args.realtime,
                                            Path(tmp))

@@ -69,6 +69,7 @@ from services.runtime.zenoh_config import add_zenoh_args, zenoh_config_from_args
 REBUILD_FLUSH_WAIT_S = 2.0
 #: What a matcher's ``done`` status reports that goes into ``bus.matchers.<label>``.
 MATCHER_REPORTS = ("epochs_missing", "samples_skipped", "input_stale_events", "input_stale_s", "nonfinite_fixes",
+                   "fixes_resent",
                    *REJECTIONS)
 
 

@@ -29,6 +29,12 @@ It reports how far it has got on ``gravnav/<run>/progress/matcher-<label>/<id>``
 last sample handled): unpaced, the source never runs more than a window of epochs
 ahead of the slowest such consumer.
 
+It keeps its last :data:`RESEND_FIXES` fixes and follows the recorder's liveliness:
+when a recorder is back after an absence (the bench restarted it), the fixes go out
+again as they were (``event=fixes_resent``; the evaluator counts a fix once, a
+session read as one counts a message recorded twice once), so the recording of the
+run lacks none that the dead recorder had not flushed.
+
 Samples lost on the bus (a link cut, a router restart) are bridged by the feed
 (``services.runtime.sample_feed.SampleFeed``): the filter keeps its state, is
 carried across the gap by the INS, and its next fix is on the run's grid with the
@@ -60,11 +66,13 @@ Command line::
 from __future__ import annotations
 
 import argparse
+import collections
 import dataclasses
 import json
 import logging
 import queue
 import sys
+import threading
 import time
 
 import numpy as np
@@ -77,6 +85,7 @@ from services.runtime.flow_control import ProgressReporter
 from services.runtime.input_watch import STALE_AFTER_S, InputWatch
 from services.runtime.logs import log_event, setup_logging
 from services.runtime.matching import RunState, fix_message, new_run_state
+from services.runtime.presence import Presence, follow
 from services.runtime.service import ServiceRuntime, new_instance_id
 from services.runtime.zenoh_config import add_zenoh_args, zenoh_config_from_args
 
@@ -86,6 +95,10 @@ QUEUE_SIZE = 256
 FIRST_FIX_WAIT_S = 10.0
 #: After end_of_stream, give up waiting for missing samples after this idle time [s].
 EOS_IDLE_TIMEOUT_S = 5.0
+#: Fixes kept to publish again for a restarted recorder (its unflushed second, unpaced, is ~60 fixes at most).
+RESEND_FIXES = 256
+#: The service whose restart the fixes are published again for.
+RECORDER_SERVICE = "recorder"
 
 
 class MatcherLoop:
@@ -126,11 +139,16 @@ class MatcherLoop:
         self.last_seq = -1  # highest sample seq received
         self.last_activity = time.monotonic()
         self.done = False
+        self.recent_fixes: collections.deque = collections.deque(maxlen=RESEND_FIXES)
+        self.fixes_resent = 0
+        self.recorder_back = threading.Event()  # set by the liveliness callback; the resend is the main thread's
+        self.recorders = Presence([RECORDER_SERVICE], member_of=lambda service, _: service)
 
     def start(self) -> None:
         """Declare the sample and control subscribers (their callbacks only enqueue), then announce: ready."""
         self.rt.subscribe(keys.sample(self.run_id), self._enqueue, expected=Sample, publishers=frozenset({self.source}))
         self.rt.subscribe(keys.control(self.run_id), self._enqueue, expected=Control)
+        self.rt.adopt(follow(self.rt.session, self.recorders, self._on_recorder))
         self.rt.announce()
         self.progress.handled(self.state.samples, -1)
         self.progress.send()
@@ -138,6 +156,19 @@ class MatcherLoop:
 
     def _enqueue(self, msg) -> None:  # blocks when full: back-pressure to the publisher
         self.inbox.put((time.time_ns(), msg))
+
+    def _on_recorder(self, member: str, window: dict) -> None:
+        if window["down_s"] is not None:  # a recorder is back after an absence
+            self.recorder_back.set()
+
+    def resend_fixes(self) -> None:
+        """A restarted recorder is back: publish the kept fixes again, as they were."""
+        self.recorder_back.clear()
+        kept = list(self.recent_fixes)
+        for msg in kept:
+            self.fix_pub.put(msg)
+        self.fixes_resent += len(kept)
+        log_event(self.log, "fixes_resent", matcher=self.label, fixes=len(kept))
 
     # -- the stream
     def process(self, msg: Sample, recv_ns: int) -> None:
@@ -174,6 +205,7 @@ class MatcherLoop:
             log_event(self.log, "no_fix_subscriber", logging.WARNING, waited_s=FIRST_FIX_WAIT_S)
         msg = fix_message(self.rt.stamper, self.label, fix, ms, *stamps, k_offset=state.k_offset)
         self.fix_pub.put(msg)
+        self.recent_fixes.append(msg)
         state.n_fixes += 1
         state.last_k = msg.k
         if self.checkpointer is not None and self.checkpointer.due():
@@ -186,7 +218,8 @@ class MatcherLoop:
         detail = {"fixes": self.state.n_fixes, "samples": self.state.samples, "label": self.label, "name": self.name,
                   "stream_gaps": feed.gaps, "epochs_missing": feed.epochs_missing,
                   "samples_skipped": feed.samples_skipped, "stale_samples": feed.stale, "input_stale_events": watch.events,
-                  "input_stale_s": round(watch.stale_s, 3), "nonfinite_fixes": self.nonfinite_fixes}
+                  "input_stale_s": round(watch.stale_s, 3), "nonfinite_fixes": self.nonfinite_fixes,
+                  "fixes_resent": self.fixes_resent}
         if self.checkpointer is not None:
             detail.update(self.checkpointer.close())  # what is pending is written, then the file goes
         self.status_pub.put(self.rt.status_message(status, detail))
@@ -237,6 +270,8 @@ class MatcherLoop:
     def run(self) -> None:
         """Until stopped: take messages from the inbox and handle them."""
         while not self.rt.stop_requested.is_set():
+            if self.recorder_back.is_set():
+                self.resend_fixes()
             try:
                 recv_ns, msg = self.inbox.get(timeout=0.2)
             except queue.Empty:

@@ -170,6 +170,14 @@ def _recorder(out, results, tracks, offline, lost) -> None:
     assert lost[0] == 0, lost
     assert eos["credit_holds"] == 1 and eos["resends"] == 1 and eos["resend_incomplete"] == 0, eos
     assert 0 < eos["resent_messages"] <= 3 * (2 * CREDIT_WINDOW_EPOCHS // 60 + 2) + 8, eos  # batches of 60 + samples
+    # and every matcher published its last fixes again for the new recorder: the session has each fix once
+    recorded: dict = {}
+    for m in iter_recorded(out / "session.mcap", kinds=["fix"]):
+        f = decode(m.payload)
+        recorded.setdefault(f.matcher, set()).add(f.k)
+    for label in MATCHERS:
+        assert results["bus"]["matchers"][label]["fixes_resent"] > 0, label
+        assert recorded[label] == set(range(results["matchers"][label]["fixes"])), label
 
 
 def _evaluator(out, results, tracks, offline, lost) -> None:
