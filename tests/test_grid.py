@@ -112,3 +112,41 @@ def test_millions_of_points_vectorized():
     p = np.random.default_rng(0).uniform([0, 0], [1100, 400], (2_000_000, 2))
     out = m.interp(p)
     assert out.shape == (2_000_000,) and np.isfinite(out).all()
+
+
+def _reference_bilinear(gmap: GravityMap, p):
+    """The bilinear value and gradient as first written (2-D indexing, np.clip, np.stack): the fast path must give
+    the same bits."""
+    p = np.asarray(p, dtype=np.float64)
+    ny, nx = gmap.shape
+    fx, fy = (p[..., 0] - gmap.x0) / gmap.dx, (p[..., 1] - gmap.y0) / gmap.dy
+    tol = 1e-9
+    inside = (fx >= -tol) & (fx <= nx - 1 + tol) & (fy >= -tol) & (fy <= ny - 1 + tol)
+    fx = np.where(inside, np.clip(fx, 0.0, nx - 1), 0.0)
+    fy = np.where(inside, np.clip(fy, 0.0, ny - 1), 0.0)
+    j, i = np.minimum(fx.astype(np.intp), nx - 2), np.minimum(fy.astype(np.intp), ny - 2)
+    u, v, g = fx - j, fy - i, gmap.values
+    m00, m01, m10, m11 = g[i, j], g[i, j + 1], g[i + 1, j], g[i + 1, j + 1]
+    m = (1 - u) * (1 - v) * m00 + u * (1 - v) * m01 + (1 - u) * v * m10 + u * v * m11
+    gx = ((1 - v) * (m01 - m00) + v * (m11 - m10)) / gmap.dx
+    gy = ((1 - u) * (m10 - m00) + u * (m11 - m01)) / gmap.dy
+    value_only = (1 - v) * ((1 - u) * m00 + u * m01) + v * ((1 - u) * m10 + u * m11)
+    grad = np.stack([np.where(inside, gx, np.nan), np.where(inside, gy, np.nan)], axis=-1)
+    return np.where(inside, m, np.nan), grad, np.where(inside, value_only, np.nan)
+
+
+def test_the_bilinear_fast_path_gives_the_reference_bits():
+    rng = np.random.default_rng(7)
+    values = rng.normal(0, 20, (37, 53))
+    values[5, 7] = np.nan  # a hole propagates the same way
+    gmap = GravityMap(values, x0=-1000.0, y0=250.0, dx=370.0, dy=410.0)
+    span = np.array([53 * 370.0, 37 * 410.0])
+    p = rng.uniform(-0.1, 1.1, (4, 500, 2)) * span + np.array([-1000.0, 250.0])  # inside, edges and outside
+    p[0, :5] = [[-1000.0, 250.0], [-1000.0 + 52 * 370.0, 250.0 + 36 * 410.0], [np.nan, 0.0], [1e30, 1e30],
+                [-1000.0 + 52 * 370.0 + 1e-7, 250.0]]
+    m, grad, value_only = _reference_bilinear(gmap, p)
+    got_m, got_grad = gmap.value_and_gradient(p)
+    np.testing.assert_array_equal(got_m, m)
+    np.testing.assert_array_equal(got_grad, grad)
+    np.testing.assert_array_equal(gmap.interp(p), value_only)
+    assert np.isnan(got_m).any() and np.isfinite(got_m).any()

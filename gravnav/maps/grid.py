@@ -168,11 +168,19 @@ class GravityMap:
         # a point on the last node row/column may land a rounding error outside: allow 1e-9 cell
         tol = 1e-9
         inside = (fx >= -tol) & (fx <= nx - 1 + tol) & (fy >= -tol) & (fy <= ny - 1 + tol)
-        fx = np.where(inside, np.clip(fx, 0.0, nx - 1), 0.0)
-        fy = np.where(inside, np.clip(fy, 0.0, ny - 1), 0.0)
+        # np.clip's wrapper costs more than the arithmetic at the few points a window holds; same values
+        fx = np.where(inside, np.minimum(np.maximum(fx, 0.0), nx - 1), 0.0)
+        fy = np.where(inside, np.minimum(np.maximum(fy, 0.0), ny - 1), 0.0)
         j = np.minimum(fx.astype(np.intp), nx - 2)
         i = np.minimum(fy.astype(np.intp), ny - 2)
         return i, j, fx - j, fy - i, inside
+
+    def _corners(self, i, j):
+        """The node values ``m[i, j], m[i, j+1], m[i+1, j], m[i+1, j+1]`` (one flat ``take`` each)."""
+        nx = self.shape[1]
+        flat = self.values.reshape(-1)
+        k = i * nx + j
+        return flat.take(k), flat.take(k + 1), flat.take(k + nx), flat.take(k + (nx + 1))
 
     def value_and_gradient(self, p, method: Method | None = None):
         """Anomaly [mGal] and gradient ``[dm/dx, dm/dy]`` [mGal/m] at ``p[..., 2]`` [m].
@@ -186,11 +194,11 @@ class GravityMap:
         method = method or self.method
         i, j, u, v, inside = self._cells(p)
         if method == "bilinear":
-            g = self.values
-            m00, m01, m10, m11 = g[i, j], g[i, j + 1], g[i + 1, j], g[i + 1, j + 1]
-            m = (1 - u) * (1 - v) * m00 + u * (1 - v) * m01 + (1 - u) * v * m10 + u * v * m11
-            gx = ((1 - v) * (m01 - m00) + v * (m11 - m10)) / self.dx
-            gy = ((1 - u) * (m10 - m00) + u * (m11 - m01)) / self.dy
+            m00, m01, m10, m11 = self._corners(i, j)
+            a, b = 1 - u, 1 - v
+            m = a * b * m00 + u * b * m01 + a * v * m10 + u * v * m11
+            gx = (b * (m01 - m00) + v * (m11 - m10)) / self.dx
+            gy = (a * (m10 - m00) + u * (m11 - m01)) / self.dy
         elif method == "bicubic":
             wu, dwu = _keys_weights(u)
             wv, dwv = _keys_weights(v)
@@ -204,8 +212,11 @@ class GravityMap:
             gy = np.einsum("...r,...rc,...c->...", dwv, st, wu) / self.dy
         else:
             raise ValueError(f"unknown interpolation method {method!r}")
+        outside = ~inside
         m = np.where(inside, m, np.nan)
-        grad = np.stack([np.where(inside, gx, np.nan), np.where(inside, gy, np.nan)], axis=-1)
+        grad = np.empty(m.shape + (2,))
+        grad[..., 0], grad[..., 1] = gx, gy
+        grad[outside] = np.nan
         return m, grad
 
     def interp(self, p, method: Method | None = None) -> np.ndarray:
@@ -213,8 +224,9 @@ class GravityMap:
         method = method or self.method
         if method == "bilinear":
             i, j, u, v, inside = self._cells(p)
-            g = self.values
-            m = (1 - v) * ((1 - u) * g[i, j] + u * g[i, j + 1]) + v * ((1 - u) * g[i + 1, j] + u * g[i + 1, j + 1])
+            m00, m01, m10, m11 = self._corners(i, j)
+            a = 1 - u
+            m = (1 - v) * (a * m00 + u * m01) + v * (a * m10 + u * m11)
             return np.where(inside, m, np.nan)
         return self.value_and_gradient(p, method)[0]
 
