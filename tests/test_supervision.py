@@ -10,7 +10,7 @@ downtime, and the matchers not killed give exactly the offline fixes, all of the
 * recorder: the stream waits for its restart (a held consumer), the new one goes
   on in ``session-1.mcap`` and gets again what the dead one had not flushed (the
   source's resend), the cut segment is recovered, and both read as one session:
-  no epoch is lost;
+  no epoch and no fix is lost, unpaced and paced at 180x (``recorder-paced``);
 * evaluator: the restarted one rebuilds from the recording, results.json complete;
 * simulator: the restarted one resumes after the slowest consumer's epoch (the
   faster ones drop what comes twice): nothing is lost;
@@ -53,7 +53,7 @@ PRESET, SEED, MATCHERS, HOURS = "strong", 0, ["ins", "tercom"], 1.0
 KILL_AT_SEQ = 1200
 #: Paced runs: a killed matcher leaves the credit set, and unpaced the rest of the stream may be gone before it is
 #: back (its restart takes seconds); at 180x the hour lasts 20 s.
-REALTIME = {"matcher-tercom": 180.0}
+REALTIME = {"matcher-tercom": 180.0, "recorder-paced": 180.0}
 
 
 @pytest.fixture(scope="module")
@@ -88,12 +88,12 @@ def _killer(child_name: str, seen: dict):
     return hook
 
 
-def _bench(tmp_path, child: str):
-    out = tmp_path / child
+def _bench(tmp_path, case: str):
+    out = tmp_path / case
     seen: dict = {"stamps": {}}
     plan = simulated_plan(PRESET, out=out, seed=SEED, matchers=MATCHERS, overrides=[f"trajectory.duration_h={HOURS}"],
-                          timeout_s=150, realtime=REALTIME.get(child, 0.0))
-    plan.on_started = _killer(child, seen)
+                          timeout_s=150, realtime=REALTIME.get(case, 0.0))
+    plan.on_started = _killer(case.removesuffix("-paced"), seen)
     t0 = time.monotonic()
     results = Bench(plan).run()
     seen["bench_s"] = time.monotonic() - t0
@@ -122,9 +122,10 @@ def _recorder_loss(out, seen: dict) -> tuple[int, float, float]:
     return len(lost), (max(stamps) - min(stamps)) / 1e9, float(lost[-1] - lost[0] + 1)
 
 
-@pytest.mark.parametrize("child", ["map", "recorder", "evaluator", "simulator", "matcher-tercom"])
-def test_a_child_killed_mid_run_is_restarted_and_the_run_completes(tmp_path, offline, child, capsys):
-    out, results, tracks, seen = _bench(tmp_path, child)
+@pytest.mark.parametrize("case", ["map", "recorder", "recorder-paced", "evaluator", "simulator", "matcher-tercom"])
+def test_a_child_killed_mid_run_is_restarted_and_the_run_completes(tmp_path, offline, case, capsys):
+    out, results, tracks, seen = _bench(tmp_path, case)
+    child = case.removesuffix("-paced")
     bench = results["bench"]
     assert seen["reached"] and "incomplete" not in results, results.get("incomplete")
     faults = bench["faults"]
@@ -140,18 +141,18 @@ def test_a_child_killed_mid_run_is_restarted_and_the_run_completes(tmp_path, off
         np.testing.assert_array_equal(tracks[label], offline["tracks"][label], err_msg=label)
     lost = _recorder_loss(out, seen)
     with capsys.disabled():
-        print(f"\n{child} SIGKILL at INS epoch {seen['killed_at_seq']}: restarted, down {fault['downtime_s']:.2f} s; "
+        print(f"\n{case} SIGKILL at INS epoch {seen['killed_at_seq']}: restarted, down {fault['downtime_s']:.2f} s; "
               f"bench {seen['bench_s']:.1f} s; recording misses {lost[0]} INS epochs "
               f"({lost[2]:.0f} s of stream published over {lost[1]:.3f} s); "
               f"segments {[p.name for p in session_segments(out / 'session.mcap')]}")
-    CHECKS[child](out, results, tracks, offline, lost)
+    CHECKS[case](out, results, tracks, offline, lost)
 
 
 def _map(out, results, tracks, offline, lost) -> None:
     assert lost[0] == 0
 
 
-def _recorder(out, results, tracks, offline, lost) -> None:
+def _recorder(out, results, tracks, offline, lost, *, paced: bool = False) -> None:
     segments = session_segments(out / "session.mcap")
     assert [p.name for p in segments] == ["session.mcap", "session-1.mcap"]
     assert results["bench"]["session_segments"] == [str(p) for p in segments]
@@ -169,7 +170,8 @@ def _recorder(out, results, tracks, offline, lost) -> None:
     eos = results["bus"]["end_of_stream"]
     assert lost[0] == 0, lost
     assert eos["credit_holds"] == 1 and eos["resends"] == 1 and eos["resend_incomplete"] == 0, eos
-    assert 0 < eos["resent_messages"] <= 3 * (2 * CREDIT_WINDOW_EPOCHS // 60 + 2) + 8, eos  # batches of 60 + samples
+    per_epoch = 3 if paced else 3 / 60  # one message per epoch and kind paced, batches of 60 unpaced
+    assert 0 < eos["resent_messages"] <= per_epoch * 2 * (CREDIT_WINDOW_EPOCHS + 60) + 8, eos  # + samples
     # and every matcher published its last fixes again for the new recorder: the session has each fix once
     recorded: dict = {}
     for m in iter_recorded(out / "session.mcap", kinds=["fix"]):
@@ -204,7 +206,8 @@ def _matcher(out, results, tracks, offline, lost) -> None:
     assert "restarted ---" in log and "event=restored" in log  # from its checkpoint
 
 
-CHECKS = {"map": _map, "recorder": _recorder, "evaluator": _evaluator, "simulator": _simulator,
+CHECKS = {"map": _map, "recorder": _recorder, "recorder-paced": lambda *a: _recorder(*a, paced=True),
+          "evaluator": _evaluator, "simulator": _simulator,
           "matcher-tercom": _matcher}
 
 
