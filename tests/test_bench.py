@@ -82,6 +82,15 @@ def test_bench_counts_messages_without_gaps(bench_run):
         assert 0.0 < m["latency_ms_median"] <= m["latency_ms_p99"]
 
 
+def test_mcap_info_counts_the_epochs_of_the_batches(bench_run):
+    out, _, results = bench_run
+    from services.files.mcap_tools import info_text
+
+    rows = [line for line in info_text(out / "session.mcap").splitlines() if "_batch " in line]
+    assert len(rows) == 3 and all(line.endswith("(5401 epochs)") for line in rows), rows
+    assert all(f" {math.ceil(5401 / 60)} " in line for line in rows), rows
+
+
 def test_a_foreign_matcher_is_evaluated_beside_the_built_in_ones(bench_run):
     _, _, results = bench_run
     row = results["matchers"]["foreign"]

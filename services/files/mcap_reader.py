@@ -332,6 +332,8 @@ class _Summary:
             return
         if msg.publisher not in row["publishers"]:
             row["publishers"].append(msg.publisher)
+        if type(getattr(msg, "t_ns", None)) is tuple:  # an epoch batch: its epochs count too
+            row["epochs"] = row.get("epochs", 0) + len(msg.t_ns)
         self.tracker.track(msg)
         s = self.seqs.setdefault((msg.KIND, msg.publisher), [msg.seq, msg.seq])
         s[0], s[1] = min(s[0], msg.seq), max(s[1], msg.seq)

@@ -89,7 +89,9 @@ def info_text(path: str | os.PathLike) -> str:
         for topic, row in s["topics"].items():
             span = ns_to_s(row["last_ns"] - row["first_ns"])
             pubs = ",".join(row["publishers"]) or "-"
-            lines.append(f"  {topic:<{width}}  {labels[topic]:<{label_width}} {row['count']:>8}  {span:9.3f} s  from {pubs}")
+            epochs = f" ({row['epochs']} epochs)" if "epochs" in row else ""
+            lines.append(f"  {topic:<{width}}  {labels[topic]:<{label_width}} {row['count']:>8}  {span:9.3f} s  from {pubs}"
+                         + epochs)
     total_gaps = s["gaps"]
     lines.append(f"seq gaps:    {total_gaps}" + ("" if total_gaps else " (every stream complete)"))
     for st in s["streams"]:
