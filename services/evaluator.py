@@ -89,13 +89,11 @@ def announced_truth_epochs(detail: dict) -> int:
 class FixBook:
     """Thread-safe store of the truth stream and every matcher's fixes of one run.
 
-    With ``sample_t_ns`` only the truth at those times (the run's matching samples) is
-    kept, so the store grows with the fixes, not with the 1 Hz stream; without, every
-    epoch's (the bus evaluator: its samples come with the stream).
+    The truth of every epoch is kept (the run's samples, and so their times, come with
+    the stream): 28 800 positions for an 8-h run at 1 Hz.
     """
 
-    def __init__(self, sample_t_ns: set[int] | None = None):
-        self.sample_t_ns = sample_t_ns
+    def __init__(self):
         self.lock = threading.Lock()
         self.truth: dict[int, np.ndarray] = {}
         self.fixes: dict[str, list[Fix]] = {}
@@ -111,8 +109,6 @@ class FixBook:
     def add_truth(self, t_ns: int, position: np.ndarray) -> list[Fix]:
         """Store the true position at ``t_ns``; return the pending fixes it lets us score."""
         with self.lock:
-            if self.sample_t_ns is not None and t_ns not in self.sample_t_ns:
-                return []
             self.truth[t_ns] = position
             if not any(self.pending.values()):
                 return []

@@ -48,7 +48,7 @@ from messages.types import RunInfo
 from services.files.mcap_format import McapSessionError
 from services.files.segments import iter_recorded
 from services.files.sessions import recorded_run_info
-from services.runtime.epoch_batches import DEFAULT_EPOCH_BATCH, RAW_KIND, unbatched
+from services.runtime.epoch_batches import RAW_KIND, add_epoch_batch_arg, check_epoch_batch_arg, unbatched
 from services.runtime.flow_control import Credits
 from services.runtime.logs import log_event, setup_logging
 from services.runtime.run_context import serve_run_info
@@ -182,9 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--realtime", type=float, default=0.0, help="pace at X times the recorded run clock; 0 = as fast as the subscribers take it (default)"
     )
     parser.add_argument("--autostart", action="store_true", help="start at once instead of waiting for the start control")
-    parser.add_argument("--epoch-batch", type=int, default=DEFAULT_EPOCH_BATCH, metavar="B",
-                        help=f"unpaced, publish the raw epochs in batches of B (default {DEFAULT_EPOCH_BATCH}; 1 = one "
-                             "message per epoch; messages/WIRE.md, Epoch batches)")
+    add_epoch_batch_arg(parser)
     parser.add_argument("--subscriber-timeout", type=float, default=10.0, help="bound on the wait for sensor subscribers [s] (default 10)")
     parser.add_argument("--id", dest="instance", default=None, help="instance id (default replayer-<pid>-<hex>)")
     parser.add_argument("--log-level", default="INFO", help="logging level (default INFO)")
@@ -230,8 +228,7 @@ def checked_args(argv: list[str] | None) -> tuple[argparse.Namespace, object]:
         parser.error(f"--seed must be >= 0 (numpy SeedSequence entropy), got {args.seed}")
     if not args.subscriber_timeout >= 0:
         parser.error(f"--subscriber-timeout must be >= 0, got {args.subscriber_timeout}")
-    if args.epoch_batch < 1:
-        parser.error(f"--epoch-batch must be >= 1 [epochs], got {args.epoch_batch}")
+    check_epoch_batch_arg(parser, args)
     try:
         return args, zenoh_config_from_args(args)
     except ValueError as exc:

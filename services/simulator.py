@@ -22,7 +22,7 @@ import logging
 import math
 import sys
 
-from services.runtime.epoch_batches import DEFAULT_EPOCH_BATCH
+from services.runtime.epoch_batches import add_epoch_batch_arg, check_epoch_batch_arg
 from services.runtime.logs import setup_logging
 from services.runtime.scenario_args import add_scenario_args, scenario_from_args
 from services.runtime.service import ServiceRuntime
@@ -41,9 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--realtime", type=float, default=0.0, metavar="X",
                    help="pace at X times real time (default 0: as fast as the slowest subscriber takes it)")
     p.add_argument("--autostart", action="store_true", help="start at once instead of waiting for `start`")
-    p.add_argument("--epoch-batch", type=int, default=DEFAULT_EPOCH_BATCH, metavar="B",
-                   help=f"unpaced, publish the raw epochs in batches of B (default {DEFAULT_EPOCH_BATCH}; 1 = one message "
-                        "per epoch; messages/WIRE.md, Epoch batches)")
+    add_epoch_batch_arg(p)
     p.add_argument("--id", dest="instance", default=None, help="instance id (default simulator-<pid>-<hex>)")
     p.add_argument("--log-level", default="INFO")
     add_zenoh_args(p)
@@ -57,8 +55,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--seed: must be >= 0 (numpy SeedSequence entropy), got {args.seed}")
     if not (math.isfinite(args.realtime) and args.realtime >= 0):
         parser.error(f"--realtime: must be a finite factor >= 0 (0 = unpaced), got {args.realtime}")
-    if args.epoch_batch < 1:
-        parser.error(f"--epoch-batch: must be >= 1 [epochs], got {args.epoch_batch}")
+    check_epoch_batch_arg(parser, args)
     setup_logging(args.log_level.upper())
     log = logging.getLogger("gravnav.services.simulator")
     try:

@@ -19,6 +19,7 @@ the evaluator the bottleneck of an unpaced bench.
 
 from __future__ import annotations
 
+import argparse
 from typing import Iterable, Iterator
 
 import numpy as np
@@ -32,6 +33,19 @@ DEFAULT_EPOCH_BATCH = 60
 #: The array fields of each raw kind (stacked one row per epoch in its batch).
 _ARRAYS = {"truth": ("position", "velocity"), "ins": ("position", "velocity", "covariance"),
            "gravity": ("anomaly_mgal",)}
+
+
+def add_epoch_batch_arg(parser: argparse.ArgumentParser) -> None:
+    """The sources' ``--epoch-batch B`` option (check it with :func:`check_epoch_batch_arg`)."""
+    parser.add_argument("--epoch-batch", type=int, default=DEFAULT_EPOCH_BATCH, metavar="B",
+                        help=f"unpaced, publish the raw epochs in batches of B (default {DEFAULT_EPOCH_BATCH}; 1 = one "
+                             "message per epoch; messages/WIRE.md, Epoch batches)")
+
+
+def check_epoch_batch_arg(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """``parser.error`` naming ``--epoch-batch`` unless it is >= 1."""
+    if args.epoch_batch < 1:
+        parser.error(f"--epoch-batch: must be >= 1 [epochs], got {args.epoch_batch}")
 
 
 def batch_payload(kind: str, payloads: list[dict]) -> dict:

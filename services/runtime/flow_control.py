@@ -143,6 +143,7 @@ class Credits:
         self.paced = False  # a paced stream: no window, only the wait for a held consumer's restart
         self._gone: dict[tuple[str, str], float] = {}  # held consumers gone, since when (monotonic) [s]
         self._resent_for: set[tuple[str, str]] = set()  # gone held consumers whose successor had the resend
+        self._successor_seen = False  # a second instance of a held service has reported: a resend may be due
         self.cv = threading.Condition()
         self.progress: dict[tuple[str, str], Progress] = {}
         self.gating: set[tuple[str, str]] = set()
@@ -160,6 +161,9 @@ class Credits:
     def _on_progress(self, msg: Progress) -> None:
         member = (msg.service, msg.publisher)
         with self.cv:
+            if member not in self.progress and msg.service in self.hold and any(
+                    s == msg.service for s, _ in self.progress):
+                self._successor_seen = True
             self.progress[member] = msg
             if member not in self.gating and self.published and not msg.done and self._caught_up(msg.t_ns,
                                                                                                   self.published[0]):
@@ -238,7 +242,7 @@ class Credits:
     def take_resend(self) -> list[tuple[str, str, int]]:
         """Gone instances of a held service that a live successor has replaced, each once: ``(service, instance,
         t_ns)`` with the last epoch it reported handled (-1: none) [ns]; the source publishes again what came after."""
-        if not self.hold:
+        if not self._successor_seen:  # the source's hot path: one test per message in a run without a restart
             return []
         out = []
         with self.cv:
