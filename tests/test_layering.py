@@ -205,7 +205,8 @@ def test_a_matcher_process_imports_no_scipy_module_it_does_not_use():
 
 def test_the_bench_plan_is_made_without_scipy_stats(tmp_path):
     """Everything the bench starts waits for its plan: the CLI, the scenario and the run id import no scipy.stats
-    (a 95% interval needs it, one seed has none; measured 0.7 s of the launcher's start before any child)."""
+    (a 95% interval needs it, one seed has none; measured: the plan took 1.2-1.4 s of the launcher's start with it,
+    0.3-0.45 s without)."""
     import subprocess
     import sys
 
