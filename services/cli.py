@@ -156,6 +156,10 @@ def print_table(results: dict) -> None:
         print(f"\n{name}: {len(results['seeds'])} seed(s)"
               + (f", full-state PCRLB {bound:.0f} m" if bound else "")
               + (" (noise model estimated from the data)" if sc.get("pcrlb_noise") == "estimated" else "")
+              + (f" (first-order misfit), {sc['pcrlb_smooth_rmse_m']:.0f} m (second-order), "
+                 f"{sc['pcrlb_gaussian_rmse_m']:.0f} m (Gaussian misfit"
+                 + (", the world's own)" if sc.get("pcrlb_noise") != "estimated" else ", estimated)")
+                 if bound and sc.get("pcrlb_gaussian_rmse_m") and sc.get("pcrlb_smooth_rmse_m") else "")
               + (f", gradient along track {sc['gradient_rms_mgal_per_km']:.2f} mGal/km" if sc.get("gradient_rms_mgal_per_km") else ""))
         for line in scenario_lines(sc):
             print(line)

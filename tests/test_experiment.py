@@ -59,6 +59,8 @@ def test_run_task_scores_rows_and_bounds():
     b = r["bounds"]
     assert 0 < b["pcrlb_rmse_m"] < r["rows"]["ins"]["rmse_m"]
     assert 0 < b["pcrlb_white_rmse_m"] < r["rows"]["ins"]["rmse_m"]
+    # the simulated world's own bound (Gaussian-correlated map error) is below both Markov stand-ins
+    assert 0 < b["pcrlb_gaussian_rmse_m"] < b["pcrlb_smooth_rmse_m"] < b["pcrlb_rmse_m"]
     assert len(r["tracks"]["pcrlb"]) == 76
 
 

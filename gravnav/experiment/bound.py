@@ -27,6 +27,16 @@ filter that models the smoothness (``mpf`` with ``map_error_model = "gm2"``) can
 the first-order "bound". Neither is the exact bound of a Gaussian-correlated field
 (not a Markov process); the second-order one is the closer stand-in.
 
+The *Gaussian* full-state bound (``pcrlb_gaussian_rmse_m``) needs no stand-in: it
+conditions on the misfit's own covariance (:mod:`gravnav.pcrlb_correlated`). For
+simulated gravity that is the simulated error exactly: Gaussian-correlated between
+the reference grid's nodes, read bilinearly (``grid_field_covariance_at``), over the
+2-D true positions, with a constant datum; it is the bound of the world as simulated,
+and lower than both Markov stand-ins (measured, 10 seeds: paper-sim 445 / 349 / 253 m
+first-order / smooth / Gaussian). For a cruise it takes the estimated sigma and 1/e
+length in a Gaussian shape (an assumption about the real misfit's shape, labelled
+estimated like the others).
+
 In both, the misfit estimated from the samples is returned (``misfit``) so a
 simulated world shows how well the estimator recovers its known truth. The white
 bound (map error as white noise) and the 2-D random-walk bound are reported beside
@@ -46,6 +56,7 @@ from gravnav.pcrlb import (
     pcrlb_random_walk_2d,
     pcrlb_white,
 )
+from gravnav.pcrlb_correlated import field_covariance_at, grid_field_covariance_at, pcrlb_correlated_misfit
 from gravnav.sampling import MatchingSample
 from gravnav.world.ins import InsErrorModel
 
@@ -77,6 +88,15 @@ def _noise_model(world, misfit: MisfitModel | None) -> dict:
             "datum_sigma": max(cfg.belief.datum_sigma_mgal, abs(datum)) if datum != 0 else None}
 
 
+def _gaussian_misfit_covariance(world, p_true: np.ndarray, noise: dict) -> np.ndarray:
+    """The misfit's covariance at the true positions [mGal^2]: the simulated field's, or the estimate's (docstring)."""
+    length = max(float(noise["corr_1e_m"]), 1e-3)  # a white field (length 0): nodes independent
+    sigma = max(float(noise["sigma_map"]), 0.0)
+    if noise["source"] == "truth" and np.all(world.reference.contains(p_true)):
+        return grid_field_covariance_at(world.reference, p_true, sigma, length)
+    return field_covariance_at(p_true, sigma, length)
+
+
 def _scored_rmse(result, scored: np.ndarray | None, score_from: int) -> float:
     if scored is None or np.array_equal(scored, np.arange(len(scored)) >= score_from):
         return result.pcrlb_rmse_m
@@ -93,7 +113,8 @@ def accuracy_bounds(world, samples: list[MatchingSample], *, score_from: int, pe
     -------
     dict
         ``pcrlb_rmse_m`` (full state), ``pcrlb_smooth_rmse_m`` (full state, second-order
-        map error), ``pcrlb_white_rmse_m``, ``pcrlb_rw_rmse_m`` [m],
+        map error), ``pcrlb_gaussian_rmse_m`` (full state, the misfit's Gaussian covariance),
+        ``pcrlb_white_rmse_m``, ``pcrlb_rw_rmse_m`` [m],
         ``pcrlb_noise`` ("truth" or "estimated": where the bound's noise model comes
         from), ``gradient_rms_mgal_per_km`` along the true track, ``misfit`` (the
         estimated misfit model as a dict, or None); with ``per_sample`` also
@@ -121,6 +142,10 @@ def accuracy_bounds(world, samples: list[MatchingSample], *, score_from: int, pe
         trans, grad, dist, sigma_map_mgal=max(sigma_map, 1e-6), map_corr_m=noise["corr_1e_m"],
         sigma_v_mgal=sigma_v, bias_sigma_mgal=noise["datum_sigma"], match_start=score_from, map_error_model="gm2",
     )
+    gaussian = pcrlb_correlated_misfit(
+        trans, grad, _gaussian_misfit_covariance(world, p_true, noise), sigma_v_mgal=sigma_v,
+        bias_sigma_mgal=noise["datum_sigma"], match_start=score_from,
+    )
     white = pcrlb_white(trans, grad, sigma_map_mgal=sigma_map, sigma_v_mgal=sigma_v, bias_sigma_mgal=noise["datum_sigma"],
                         P0=None, match_start=score_from)
     q = np.array([s.Q_step for s in samples])
@@ -130,6 +155,7 @@ def accuracy_bounds(world, samples: list[MatchingSample], *, score_from: int, pe
     out = {
         "pcrlb_rmse_m": _scored_rmse(full, scored, score_from),
         "pcrlb_smooth_rmse_m": _scored_rmse(smooth, scored, score_from),
+        "pcrlb_gaussian_rmse_m": _scored_rmse(gaussian, scored, score_from),
         "pcrlb_white_rmse_m": _scored_rmse(white, scored, score_from),
         "pcrlb_rw_rmse_m": _scored_rmse(rw, scored, score_from),
         "pcrlb_noise": noise["source"],

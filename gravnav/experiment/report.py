@@ -212,6 +212,10 @@ def results_table(sc: dict, paper: dict, n_seeds: int) -> Table:
     if bound is not None:
         label = "**full-state PCRLB (estimated misfit)**" if sc.get("pcrlb_noise") == "estimated" else "**full-state PCRLB**"
         rows.append(tuple([label, f"**{bound:.0f}**"] + ["–"] * (len(header) - 2)))
+        if sc.get("pcrlb_gaussian_rmse_m"):
+            label = "**full-state PCRLB, Gaussian misfit" + (" (estimated)**" if sc.get("pcrlb_noise") == "estimated"
+                                                            else " (the simulated world's)**")
+            rows.append(tuple([label, f"**{sc['pcrlb_gaussian_rmse_m']:.0f}**"] + ["–"] * (len(header) - 2)))
     numeric = tuple(i > 0 and h != "bias (final mGal)" for i, h in enumerate(header))
     return Table(tuple(header), tuple(rows), numeric)
 
@@ -251,12 +255,17 @@ def scenario_notes(name: str, sc: dict, reference: str, paper: dict) -> list[Blo
                "labelled estimated: the truth of a real cruise is unknown)" if sc.get("pcrlb_noise") == "estimated" else "")
             + (f"; with the map error smooth at zero lag (second-order Gauss-Markov, the closer stand-in for a "
                f"Gaussian-correlated error) {sc['pcrlb_smooth_rmse_m']:.0f} m" if sc.get("pcrlb_smooth_rmse_m") else "")
+            + (f"; with the misfit's Gaussian covariance itself (no Markov stand-in: "
+               + ("the simulated error exactly, the bound of this world" if sc.get("pcrlb_noise") != "estimated"
+                  else "the estimated sigma and length in a Gaussian shape")
+               + f") {sc['pcrlb_gaussian_rmse_m']:.0f} m" if sc.get("pcrlb_gaussian_rmse_m") else "")
             + (f"; white-map-error bound {sc['pcrlb_white_rmse_m']:.0f} m (optimistic)" if sc.get("pcrlb_white_rmse_m") else "")
             + (f"; 2-D random-walk bound {sc['pcrlb_rw_rmse_m']:.0f} m (diagnostic only, not a bound for this world)"
                if sc.get("pcrlb_rw_rmse_m") else "")
             + "."
         ))
-        lowest = min(bound, sc.get("pcrlb_smooth_rmse_m") or bound)  # the stand-ins differ; beating both is the signal
+        # the stand-ins differ; beating the lowest (the Gaussian one: the world's own where simulated) is the signal
+        lowest = min(bound, sc.get("pcrlb_smooth_rmse_m") or bound, sc.get("pcrlb_gaussian_rmse_m") or bound)
         better = [label for label, r in sc["matchers"].items() if r.get("rmse_m") is not None and r["rmse_m"] < 0.9 * lowest]
         if better:
             out.append(Paragraph(

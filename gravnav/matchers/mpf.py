@@ -6,7 +6,8 @@ matching samples as ``Phi_ins, Q_ins``; plus the map-error and datum states)::
     x^n = dp                       horizontal INS position error [m] (particles)
     x^l = [dv, phi, b_g, b_a,      the other 10 INS error states,
            e_map,                  the map error at the vehicle, first-order Gauss-Markov along track
-                                   (``map_error_model = "gm2"``: second-order, with its rate de/ds),
+                                   (``map_error_model = "gm2"``: second-order, with its rate de/ds;
+                                   ``"gm3"``: third-order, Matern 5/2, with its rate and curvature),
            b]                      the datum offset (random walk; fixed at 0 with bias = "none")
 
 The true position is ``p = p_INS - dp``, the matching-sample measurement
@@ -193,10 +194,10 @@ class MpfConfig(MatcherConfig):
         Re-initialize when ``SS_INS / SS_fix`` falls below it (module docstring); None = off.
     lost_fit_window : int
         Samples of that test [-].
-    map_error_model : {"gm1", "gm2"}
+    map_error_model : {"gm1", "gm2", "gm3"}
         The map error along track: first-order Gauss-Markov (default; what the PCRLB
-        assumes) or second-order, smooth at zero lag (:func:`map_error_blocks`), both
-        with the belief's sigma and 1/e length. A band-limited misfit (a satellite
+        assumes) or second- or third-order, smooth at zero lag (:func:`map_error_blocks`),
+        all with the belief's sigma and 1/e length. A band-limited misfit (a satellite
         model's omitted short wavelengths, a Gaussian-correlated simulated error)
         barely changes over one interval; the first-order model lets it wander
         ``sigma sqrt(2 d / L)`` per interval, and each particle's map-error state then

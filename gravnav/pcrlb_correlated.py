@@ -1,0 +1,197 @@
+r"""The full-state PCRLB with a misfit of any covariance: Gaussian conditioning (ALGORITHM.md §7, §11).
+
+:func:`gravnav.pcrlb.pcrlb_full_state` needs the misfit (map error) as a Markov
+state, so it can only take a first- or second-order Gauss–Markov stand-in for it.
+A simulated world's map error is Gaussian-correlated (:mod:`gravnav.maps.synthetic`,
+``C(r) = sigma^2 exp(-r^2 / (2 l^2))``), which no finite Markov state represents.
+This module computes the same bound without that restriction.
+
+Model (linearized along the true track, as the recursion of :mod:`gravnav.pcrlb`)::
+
+    x_{k+1} = Phi_k x_k + w_k,  x_0 ~ N(0, P_0)      the INS error state (n states)
+    z_k = H_k x_k + e_k + b + v_k,  H_k = [-grad m(p_true,k)^T, 0 ... 0]
+    e ~ N(0, C_e)  (any K x K covariance),  b ~ N(0, sigma_b^2),  v_k ~ N(0, sigma_v^2)
+
+Everything is jointly Gaussian, so the covariance of ``x_k`` given ``z_0..z_k`` is
+that of the conditional Gaussian (and the Tichavsky bound of this linear model):
+
+.. math::
+
+    P_{k|k} = \Sigma_{kk} - B_k S_k^{-1} B_k^T, \qquad
+    B_k = \mathrm{Cov}(x_k, z_{0:k}), \quad S_k = \mathrm{Cov}(z_{0:k}),
+
+with ``Cov(x_k, z_j) = Phi(k, j) Sigma_jj H_j^T`` (``j <= k``; ``Sigma`` the prior,
+no-measurement INS covariance) and
+``Cov(z_i, z_j) = H_i Cov(x_i, z_j) + C_e[i, j] + sigma_b^2 + sigma_v^2 delta_ij``.
+``S_k`` is the leading block of ``S_{K-1}``, so one Cholesky factor ``L`` serves
+every k: ``B_k S_k^{-1} B_k^T = X^T X`` with ``X = L_k^{-1} B_k^T`` (a triangular
+solve per sample, position rows only: ``O(K^3)`` in all, about a second for 700
+samples).
+
+When ``C_e`` is the covariance of a Gauss–Markov process (``exp(-d / L)``, or the
+second-order ``(1 + beta d) exp(-beta d)``) this is exactly
+:func:`gravnav.pcrlb.pcrlb_full_state` (a test holds them together); with the
+Gaussian ``C_e`` of the simulated worlds it is that world's exact bound (along the
+true track, conditional on it), which the Markov stand-ins only approximate.
+
+:func:`along_track_covariance` builds ``C_e`` from the distance along track, as the
+Markov models do; :func:`field_covariance_at` builds it from the 2-D positions
+(a track that comes back near an earlier point meets the same error there).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from gravnav.map_error_process import GM2_BETA_L, GM3_LAMBDA_L
+from gravnav.pcrlb import IntervalTransitions, PcrlbResult, _check_grad, _check_sigma, _ins_prior, _start
+
+#: Correlation shapes ``rho(d)`` by name; each falls to 1/e at its length ``L``.
+KERNELS = ("gaussian", "gm1", "gm2", "gm3")
+
+
+def correlation(kernel: str, lag_m, length_m: float) -> np.ndarray:
+    """Correlation ``rho`` at ``lag_m`` [m] of a shape whose 1/e point is ``length_m`` [m].
+
+    ``"gaussian"``: ``exp(-d^2 / L^2)`` (a simulated field of Gaussian length ``l = L / sqrt(2)``);
+    ``"gm1"``: ``exp(-d / L)``; ``"gm2"``: ``(1 + beta d) exp(-beta d)``, ``beta = 2.146 / L``
+    (:mod:`gravnav.map_error_process`); ``"gm3"``: ``(1 + r + r^2 / 3) exp(-r)``, ``r = 2.905 d / L``.
+    """
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
+    if not (math.isfinite(length_m) and length_m > 0):
+        raise ValueError(f"length_m must be a finite number > 0 [m], got {length_m!r}")
+    d = np.abs(np.asarray(lag_m, dtype=float))
+    if kernel == "gaussian":
+        return np.exp(-((d / length_m) ** 2))
+    if kernel == "gm1":
+        return np.exp(-d / length_m)
+    if kernel == "gm3":
+        r = GM3_LAMBDA_L * d / length_m
+        return (1.0 + r + r * r / 3.0) * np.exp(-r)
+    bd = GM2_BETA_L * d / length_m
+    return (1.0 + bd) * np.exp(-bd)
+
+
+def along_track_covariance(distance, sigma_mgal: float, length_m: float, kernel: str = "gaussian") -> np.ndarray:
+    """``C_e[i, j] = sigma^2 rho(|s_i - s_j|)`` [mGal^2] from the distance along track ``s`` [m], shape (K, K)."""
+    s = np.asarray(distance, dtype=float)
+    return float(sigma_mgal) ** 2 * correlation(kernel, s[:, None] - s[None, :], length_m)
+
+
+def field_covariance_at(positions, sigma_mgal: float, length_m: float, kernel: str = "gaussian") -> np.ndarray:
+    """``C_e[i, j] = sigma^2 rho(|p_i - p_j|)`` [mGal^2] of an isotropic field at positions ``p`` [m], shape (K, K)."""
+    p = np.asarray(positions, dtype=float)
+    d = np.hypot(p[:, None, 0] - p[None, :, 0], p[:, None, 1] - p[None, :, 1])
+    return float(sigma_mgal) ** 2 * correlation(kernel, d, length_m)
+
+
+def pcrlb_correlated_misfit(
+    ins: IntervalTransitions,
+    grad,
+    misfit_covariance,
+    *,
+    sigma_v_mgal: float,
+    bias_sigma_mgal: float | None = None,
+    P0=None,
+    match_start: int = 0,
+) -> PcrlbResult:
+    """Position PCRLB of the INS error state with a misfit of covariance ``misfit_covariance`` (module docstring).
+
+    Parameters
+    ----------
+    ins : IntervalTransitions
+        INS error transitions between the K matching samples.
+    grad : array_like, shape (K, 2)
+        Reference-map gradient at the true positions [mGal/m]; NaN rows carry no measurement.
+    misfit_covariance : array_like, shape (K, K)
+        Covariance of the misfit at the K samples [mGal^2] (:func:`along_track_covariance`,
+        :func:`field_covariance_at`).
+    sigma_v_mgal : float
+        White noise of one matching sample [mGal], > 0.
+    bias_sigma_mgal : float or None
+        Prior standard deviation of a constant datum [mGal]; None: no datum.
+    P0 : array_like, shape (n, n), optional
+        INS error covariance at sample 0; default ``ins.p0``.
+    match_start : int
+        First sample counted in ``pcrlb_rmse_m``.
+
+    Returns
+    -------
+    PcrlbResult
+        ``covariance`` of shape (K, 2, 2): the bound on the horizontal position error [m^2].
+    """
+    K = ins.n_samples
+    n = ins.n_states
+    g = _check_grad(grad, K)
+    C_e = np.asarray(misfit_covariance, dtype=float)
+    if C_e.shape != (K, K) or not np.all(np.isfinite(C_e)):
+        raise ValueError(f"misfit_covariance must be finite with shape ({K}, {K}), got {C_e.shape}")
+    sig_v = _check_sigma("sigma_v_mgal", sigma_v_mgal)
+    if sig_v == 0.0:
+        raise ValueError("sigma_v_mgal must be > 0")
+    sig_b = _check_sigma("bias_sigma_mgal", bias_sigma_mgal, allow_none=True)
+    P = _ins_prior(ins, P0).astype(float)
+    from scipy.linalg import cholesky, solve_triangular
+
+    valid = np.all(np.isfinite(g), axis=1)
+    m = int(valid.sum())
+    G = np.zeros((n, m))  # Cov(x_k, z_j) of the INS part, j <= k (columns: the measured samples)
+    S = np.zeros((m, m))  # Cov(z_i, z_j), lower triangle of the INS part first
+    B_pos = np.zeros((K, 2, m))
+    prior_pos = np.zeros((K, 2, 2))
+    n_seen = np.zeros(K, dtype=int)
+    col = 0
+    for k in range(K):
+        if k:
+            P = ins.phi[k - 1] @ P @ ins.phi[k - 1].T + ins.qd[k - 1]
+            P = 0.5 * (P + P.T)
+            G[:, :col] = ins.phi[k - 1] @ G[:, :col]
+        if valid[k]:
+            h = -g[k]
+            G[:, col] = P[:, :2] @ h
+            S[col, : col + 1] = h @ G[:2, : col + 1]
+            col += 1
+        B_pos[k] = G[:2]
+        prior_pos[k] = P[:2, :2]
+        n_seen[k] = col
+    S = np.tril(S) + np.tril(S, -1).T
+    S += C_e[np.ix_(valid, valid)] + np.eye(m) * sig_v**2
+    if sig_b is not None:
+        S += sig_b**2
+    L = cholesky(S, lower=True) if m else S
+    cov = prior_pos.copy()
+    for k in range(K):
+        mk = n_seen[k]
+        if mk:
+            X = solve_triangular(L[:mk, :mk], B_pos[k, :, :mk].T, lower=True, check_finite=False)
+            cov[k] = prior_pos[k] - X.T @ X
+    cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
+    return PcrlbResult(label="full-state, misfit of given covariance", covariance=cov,
+                       match_start=_start(match_start, K))
+
+
+def grid_field_covariance_at(grid, positions, sigma_mgal: float, length_m: float, kernel: str = "gaussian") -> np.ndarray:
+    """``C_e`` [mGal^2] of a field drawn at the nodes of ``grid`` and read bilinearly at ``positions`` [m].
+
+    The simulated map error lives on the reference grid's nodes (``Cov = sigma^2 rho(|c_a - c_b|)``
+    between nodes ``c``) and is read like the map, bilinearly: ``e(p) = sum_a w_a(p) e(c_a)``
+    over the four corners, so ``C_e[i, j] = sum_{a, b} w_a(p_i) w_b(p_j) Cov(c_a, c_b)``. Between
+    nodes the read field is piecewise bilinear, rougher than the nodes' smooth correlation
+    at lags below a cell; this is its covariance exactly. Shape (K, K).
+    """
+    p = np.asarray(positions, dtype=float)
+    i, j, tx, ty, inside = grid._cells(p)
+    if not np.all(inside):
+        raise ValueError("every position must lie on the grid")
+    corners = []
+    for di, dj, w in ((0, 0, (1 - tx) * (1 - ty)), (0, 1, tx * (1 - ty)), (1, 0, (1 - tx) * ty), (1, 1, tx * ty)):
+        corners.append((grid.x0 + (j + dj) * grid.dx, grid.y0 + (i + di) * grid.dy, w))
+    C = np.zeros((p.shape[0], p.shape[0]))
+    for xa, ya, wa in corners:
+        for xb, yb, wb in corners:
+            d = np.hypot(xa[:, None] - xb[None, :], ya[:, None] - yb[None, :])
+            C += (wa[:, None] * wb[None, :]) * correlation(kernel, d, length_m)
+    return float(sigma_mgal) ** 2 * C
