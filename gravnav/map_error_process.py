@@ -1,4 +1,4 @@
-r"""The map error along track as a Markov process: first or second order (ALGORITHM.md §7, §11).
+r"""The map error along track as a Markov process of order 1 to 6 (ALGORITHM.md §7, §11).
 
 The map error ``e(s)`` [mGal] met at along-track distance ``s`` [m] enters the
 marginalized filter (:mod:`gravnav.matchers.mpf`) and the full-state PCRLB
@@ -20,19 +20,18 @@ same ``L``); ``F = [[0, 1], [-\beta^2, -2\beta]]``,
     \Phi(d) = e^{F d} = e^{-\beta d} \begin{bmatrix} 1 + \beta d & d \\ -\beta^2 d & 1 - \beta d \end{bmatrix},
     \quad P_\infty = \mathrm{diag}(\sigma^2, \beta^2 \sigma^2), \quad Q = P_\infty - \Phi P_\infty \Phi^T.
 
-``"gm3"`` — third-order (critically damped) Gauss–Markov, state ``[e, de/ds, d^2e/ds^2]``,
-the Matérn-5/2 correlation ``rho(d) = (1 + \lambda d + (\lambda d)^2 / 3) e^{-\lambda d}``,
-``\lambda = x_3 / L`` (:data:`GM3_LAMBDA_L`, 1/e at ``L`` again; Hartikainen & Särkkä 2010,
-*Kalman filtering and smoothing solutions to temporal Gaussian process regression models*):
-``F = [[0, 1, 0], [0, 0, 1], [-\lambda^3, -3 \lambda^2, -3 \lambda]]``, ``\Phi(d) = e^{F d}``,
-
-.. math::
-
-    P_\infty = \sigma^2 \begin{bmatrix} 1 & 0 & -\lambda^2/3 \\ 0 & \lambda^2/3 & 0 \\
-    -\lambda^2/3 & 0 & \lambda^4 \end{bmatrix}, \quad Q = P_\infty - \Phi P_\infty \Phi^T
-
-(``rho = 1 - (\lambda d)^2/6 + (\lambda d)^4/24 + ...``): twice differentiable, closer again
-to a Gaussian correlation, which is the limit of the series.
+``"gm3"`` ... ``"gm6"`` — order-``N`` (critically damped) Gauss–Markov, the Matérn process
+of smoothness ``N - 1/2`` (Hartikainen & Särkkä 2010, *Kalman filtering and smoothing
+solutions to temporal Gaussian process regression models*): ``(D + \lambda)^N e`` = white
+noise, in the distance unit ``L`` (``u = s / L``, state ``[e, de/du, ..., d^{N-1}e/du^{N-1}]``,
+so every state is of the order of ``sigma`` whatever ``L``), ``\lambda`` = :data:`LAMBDA_L`
+``[N]`` (1/e at ``u = 1``). ``F`` is the companion matrix of ``(s + \lambda)^N``,
+``P_\infty`` solves ``F P + P F^T + q e_N e_N^T = 0`` with ``q`` such that ``P_{00} = \sigma^2``,
+and ``\Phi(u) = e^{F u}`` and ``Q = \int_0^u \Phi q e_N e_N^T \Phi^T`` come from one matrix
+exponential (Van Loan 1978; ``P_\infty - \Phi P_\infty \Phi^T`` is the same matrix but loses
+every digit to cancellation at short steps for ``N >= 4``). For ``N = 3``:
+``rho = (1 + \lambda u + (\lambda u)^2 / 3) e^{-\lambda u}`` (Matérn 5/2). The Gaussian
+correlation of the simulated worlds is the limit ``N -> infinity``.
 
 Why several: the first-order process is rough at zero lag (it changes by about
 ``sigma sqrt(2 d / L)`` per step, a random walk's roughness), while a band-limited
@@ -45,6 +44,7 @@ at 12 km: the flat start the second-order model has and the first-order one lack
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -52,16 +52,18 @@ import numpy as np
 #: ``x`` solving ``(1 + x) exp(-x) = exp(-1)``: the second-order model's ``beta L`` at its 1/e point ``L``.
 GM2_BETA_L = 2.146193220620583
 #: ``x`` solving ``(1 + x + x^2 / 3) exp(-x) = exp(-1)``: the third-order model's ``lambda L``.
-GM3_LAMBDA_L = 2.9046299750299145
+GM3_LAMBDA_L = 2.904629975029918
+#: ``lambda L`` of the order-N models at their 1/e point ``L`` (N = 1 ... 6; the 1/e root of ``rho_N``).
+LAMBDA_L = {1: 1.0, 2: GM2_BETA_L, 3: GM3_LAMBDA_L, 4: 3.512648452729803, 5: 4.034225348329063,
+            6: 4.497844966888658}
 #: The process models, by name.
-MAP_ERROR_MODELS = ("gm1", "gm2", "gm3")
-_N_STATES = {"gm1": 1, "gm2": 2, "gm3": 3}
+MAP_ERROR_MODELS = tuple(f"gm{n}" for n in LAMBDA_L)
 
 
 def n_states(model: str) -> int:
     """Number of map-error states of ``model`` (1, 2 or 3)."""
     check_model(model)
-    return _N_STATES[model]
+    return int(model[2:])
 
 
 def check_model(model: str) -> None:
@@ -94,8 +96,8 @@ def map_error_blocks(model: str, sigma2: float, correlation_m: float, d: float):
     if model == "gm1":
         a = math.exp(-d / correlation_m)
         return np.array([[a]]), np.array([[sigma2 * (1.0 - a * a)]]), np.array([[sigma2]])
-    if model == "gm3":
-        return _gm3_blocks(sigma2, correlation_m, d)
+    if model != "gm2":
+        return _order_n_blocks(int(model[2:]), sigma2, d / correlation_m)
     beta = GM2_BETA_L / correlation_m
     bd = beta * d
     Phi = math.exp(-bd) * np.array([[1.0 + bd, d], [-beta * beta * d, 1.0 - bd]])
@@ -104,13 +106,34 @@ def map_error_blocks(model: str, sigma2: float, correlation_m: float, d: float):
     return Phi, 0.5 * (Q + Q.T), P_inf
 
 
-def _gm3_blocks(sigma2: float, correlation_m: float, d: float):
-    """The third-order blocks (module docstring): ``Phi = e^{-lambda d} (I + N d + N^2 d^2 / 2)``, ``N = F + lambda I``."""
-    lam = GM3_LAMBDA_L / correlation_m
-    F = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-(lam**3), -3.0 * lam**2, -3.0 * lam]])
-    N = F + lam * np.eye(3)  # nilpotent: (F + lambda I)^3 = 0 for the critically damped triple pole
-    Phi = math.exp(-lam * d) * (np.eye(3) + N * d + (N @ N) * (0.5 * d * d))
-    l2 = lam * lam
-    P_inf = sigma2 * np.array([[1.0, 0.0, -l2 / 3.0], [0.0, l2 / 3.0, 0.0], [-l2 / 3.0, 0.0, l2 * l2]])
-    Q = P_inf - Phi @ P_inf @ Phi.T
-    return Phi, 0.5 * (Q + Q.T), P_inf
+@functools.lru_cache(maxsize=None)
+def _order_n_model(n: int):
+    """``(F, P_inf / sigma^2, q / sigma^2)`` of the order-``n`` model in the distance unit ``L`` (module docstring)."""
+    from scipy.linalg import solve_continuous_lyapunov
+
+    lam = LAMBDA_L[n]
+    F = np.diag(np.ones(n - 1), 1)
+    F[-1, :] = [-math.comb(n, k) * lam ** (n - k) for k in range(n)]  # (s + lambda)^n
+    G = np.zeros((n, n))
+    G[-1, -1] = 1.0
+    P = solve_continuous_lyapunov(F, -G)  # the stationary covariance for a unit white-noise density
+    q = 1.0 / P[0, 0]
+    P = 0.5 * (P + P.T) * q
+    F.setflags(write=False)
+    P.setflags(write=False)
+    return F, P, q
+
+
+def _order_n_blocks(n: int, sigma2: float, u: float):
+    """The order-``n`` blocks over ``u = d / L`` (Van Loan: ``Q`` without the cancellation of ``P - Phi P Phi^T``)."""
+    from scipy.linalg import expm
+
+    F, P1, q = _order_n_model(n)
+    M = np.zeros((2 * n, 2 * n))
+    M[:n, :n] = -F
+    M[n - 1, 2 * n - 1] = q * sigma2
+    M[n:, n:] = F.T
+    E = expm(M * u)
+    Phi = np.ascontiguousarray(E[n:, n:].T)
+    Q = Phi @ E[:n, n:]
+    return Phi, 0.5 * (Q + Q.T), sigma2 * P1

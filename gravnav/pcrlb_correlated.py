@@ -45,19 +45,25 @@ import math
 
 import numpy as np
 
-from gravnav.map_error_process import GM2_BETA_L, GM3_LAMBDA_L
+from gravnav.map_error_process import LAMBDA_L, MAP_ERROR_MODELS
 from gravnav.pcrlb import IntervalTransitions, PcrlbResult, _check_grad, _check_sigma, _ins_prior, _start
 
 #: Correlation shapes ``rho(d)`` by name; each falls to 1/e at its length ``L``.
-KERNELS = ("gaussian", "gm1", "gm2", "gm3")
+KERNELS = ("gaussian", *MAP_ERROR_MODELS)
 
 
 def correlation(kernel: str, lag_m, length_m: float) -> np.ndarray:
-    """Correlation ``rho`` at ``lag_m`` [m] of a shape whose 1/e point is ``length_m`` [m].
+    r"""Correlation ``rho`` at ``lag_m`` [m] of a shape whose 1/e point is ``length_m`` [m].
 
     ``"gaussian"``: ``exp(-d^2 / L^2)`` (a simulated field of Gaussian length ``l = L / sqrt(2)``);
-    ``"gm1"``: ``exp(-d / L)``; ``"gm2"``: ``(1 + beta d) exp(-beta d)``, ``beta = 2.146 / L``
-    (:mod:`gravnav.map_error_process`); ``"gm3"``: ``(1 + r + r^2 / 3) exp(-r)``, ``r = 2.905 d / L``.
+    ``"gmN"``: the order-N Gauss-Markov (Matérn ``p + 1/2``, ``p = N - 1``) correlation of
+    :mod:`gravnav.map_error_process`, ``r = lambda_N d / L``:
+
+    .. math::
+
+        \rho(r) = e^{-r} \frac{p!}{(2p)!} \sum_{k=0}^{p} \frac{(p+k)!}{k! (p-k)!} (2r)^{p-k}
+
+    (``N = 1``: ``e^{-r}``; 2: ``(1 + r) e^{-r}``; 3: ``(1 + r + r^2/3) e^{-r}``).
     """
     if kernel not in KERNELS:
         raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
@@ -66,13 +72,12 @@ def correlation(kernel: str, lag_m, length_m: float) -> np.ndarray:
     d = np.abs(np.asarray(lag_m, dtype=float))
     if kernel == "gaussian":
         return np.exp(-((d / length_m) ** 2))
-    if kernel == "gm1":
-        return np.exp(-d / length_m)
-    if kernel == "gm3":
-        r = GM3_LAMBDA_L * d / length_m
-        return (1.0 + r + r * r / 3.0) * np.exp(-r)
-    bd = GM2_BETA_L * d / length_m
-    return (1.0 + bd) * np.exp(-bd)
+    n = int(kernel[2:])
+    p = n - 1
+    r = LAMBDA_L[n] * d / length_m
+    poly = sum(math.factorial(p + k) / (math.factorial(k) * math.factorial(p - k)) * (2.0 * r) ** (p - k)
+               for k in range(p + 1))
+    return np.exp(-r) * poly * (math.factorial(p) / math.factorial(2 * p))
 
 
 def along_track_covariance(distance, sigma_mgal: float, length_m: float, kernel: str = "gaussian") -> np.ndarray:

@@ -8,6 +8,8 @@ paper's world, honest on a flat map, and it carries the INS error state.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -190,29 +192,32 @@ def test_the_second_order_model_runs_consistently_and_beats_ins(paper_world):
     assert 0.3 < nees < 3.0
 
 
-def test_the_third_order_map_error_model_is_stationary_matern_and_has_the_declared_length():
-    """Exact: Phi = expm(F d); Phi P Phi^T + Q = P; rho = Matern 5/2, 1/e at L; smoother than gm2 per interval."""
+@pytest.mark.parametrize("model", ["gm3", "gm4", "gm5", "gm6"])
+def test_the_higher_order_map_error_models_are_stationary_matern_and_have_the_declared_length(model):
+    """Exact: Phi = expm(F u) in the unit L; Phi P Phi^T + Q = P; Q >= 0; rho = Matern, 1/e at L; smoother per order."""
     from scipy.linalg import expm
 
-    from gravnav.map_error_process import GM3_LAMBDA_L, map_error_blocks
+    from gravnav.map_error_process import LAMBDA_L, map_error_blocks
+    from gravnav.pcrlb_correlated import correlation
 
+    n = int(model[2:])
     sigma2, L = 6.2**2, 41000.0
-    lam = GM3_LAMBDA_L / L
-    assert abs((1.0 + GM3_LAMBDA_L + GM3_LAMBDA_L**2 / 3.0) * np.exp(-GM3_LAMBDA_L) - np.exp(-1.0)) < 1e-12
-    F = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-(lam**3), -3.0 * lam**2, -3.0 * lam]])
-    Phi, Q, P = map_error_blocks("gm3", sigma2, L, 370.0)
-    np.testing.assert_allclose(Phi, expm(F * 370.0), rtol=1e-10, atol=1e-20)
-    d = np.sqrt(np.diag(P))  # the states' scales differ by lambda^2 ~ 5e-9: compare in correlation units
+    lam = LAMBDA_L[n]
+    F = np.diag(np.ones(n - 1), 1)
+    F[-1] = [-math.comb(n, k) * lam ** (n - k) for k in range(n)]
+    Phi, Q, P = map_error_blocks(model, sigma2, L, 370.0)
+    np.testing.assert_allclose(Phi, expm(F * 370.0 / L), rtol=1e-10, atol=1e-14)
+    d = np.sqrt(np.diag(P))
     assert np.max(np.abs((Phi @ P @ Phi.T + Q - P) / np.outer(d, d))) < 1e-12
-    assert np.linalg.eigvalsh(Q / np.outer(d, d)).min() >= -1e-12
+    assert np.linalg.eigvalsh(Q / np.outer(d, d)).min() >= -1e-14
     for lag in (370.0, 5000.0, L):
-        r = lam * lag
-        assert abs((map_error_blocks("gm3", sigma2, L, lag)[0] @ P)[0, 0] / sigma2
-                   - (1.0 + r + r * r / 3.0) * np.exp(-r)) < 1e-9
-    _, Q2, _ = map_error_blocks("gm2", sigma2, L, 370.0)
-    assert Q[0, 0] < 0.1 * Q2[0, 0]
+        assert abs((map_error_blocks(model, sigma2, L, lag)[0] @ P)[0, 0] / sigma2
+                   - float(correlation(model, lag, L))) < 1e-9
+    assert abs((map_error_blocks(model, sigma2, L, L)[0] @ P)[0, 0] / sigma2 - np.exp(-1.0)) < 1e-9
+    lower = map_error_blocks(f"gm{n - 1}", sigma2, L, 370.0)[1]
+    assert Q[0, 0] < 0.1 * lower[0, 0]
 
 
 def test_an_unknown_map_error_model_is_refused():
     with pytest.raises(ValueError, match="map_error_model"):
-        make_config("mpf", {"map_error_model": "gm4"})
+        make_config("mpf", {"map_error_model": "gm7"})

@@ -472,4 +472,4 @@ def test_a_smooth_map_error_is_more_predictable_than_a_rough_one(tiny_setup):
           f"white {white.pcrlb_rmse_m:.1f} m")
     assert smooth.pcrlb_rmse_m < rough.pcrlb_rmse_m
     with pytest.raises(ValueError, match="map_error_model"):
-        pcrlb_full_state(ins, g, s, map_error_model="gm4")
+        pcrlb_full_state(ins, g, s, map_error_model="gm7")

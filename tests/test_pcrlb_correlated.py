@@ -15,7 +15,7 @@ from gravnav.pcrlb_correlated import (
 from tests.test_pcrlb import sinusoidal_gradient, tiny_setup  # noqa: F401 (the fixture)
 
 
-@pytest.mark.parametrize("model", ["gm1", "gm2", "gm3"])
+@pytest.mark.parametrize("model", ["gm1", "gm2", "gm3", "gm4"])
 @pytest.mark.parametrize("datum", [None, 3.0])
 def test_a_markov_misfit_gives_the_recursions_bound_exactly(tiny_setup, model, datum):  # noqa: F811
     """With the covariance of a Gauss-Markov misfit, conditioning = the Tichavsky recursion with the Markov state."""
@@ -40,21 +40,24 @@ def test_a_white_misfit_gives_the_white_bound(tiny_setup):  # noqa: F811
 
 
 def test_the_smoother_the_misfit_the_lower_the_bound(tiny_setup):  # noqa: F811
-    """Same sigma and 1/e point: gm1 > gm2 > gm3 > Gaussian (the Matern series' limit)."""
+    """Same sigma and 1/e point: gm1 > gm2 > ... > gm6 > Gaussian (the Matern series' limit)."""
     _, _, _, idx, ins, s = tiny_setup
     g = sinusoidal_gradient(s)
+    kernels = ("gm1", "gm2", "gm3", "gm4", "gm5", "gm6", "gaussian")
     rmse = [pcrlb_correlated_misfit(ins, g, along_track_covariance(s, 1.0, 5000.0, k), sigma_v_mgal=0.1,
-                                    match_start=10).pcrlb_rmse_m for k in ("gm1", "gm2", "gm3", "gaussian")]
-    print("tiny track, gm1 / gm2 / gm3 / Gaussian:", [round(r, 1) for r in rmse])
+                                    match_start=10).pcrlb_rmse_m for k in kernels]
+    print("tiny track,", " / ".join(kernels), ":", [round(r, 1) for r in rmse])
     assert rmse == sorted(rmse, reverse=True) and rmse[-1] < rmse[0]
 
 
 def test_correlation_shapes_fall_to_one_over_e_at_their_length():
-    for k in ("gaussian", "gm1", "gm2", "gm3"):
-        assert correlation(k, 0.0, 7.0) == 1.0
+    for k in ("gaussian", "gm1", "gm2", "gm3", "gm4", "gm5", "gm6"):
+        assert correlation(k, 0.0, 7.0) == pytest.approx(1.0, rel=1e-14)
         assert correlation(k, 7.0, 7.0) == pytest.approx(np.exp(-1.0), rel=1e-12)
+    r = 2.904629975029918 * 3.0 / 7.0  # Matern 5/2 in closed form
+    assert correlation("gm3", 3.0, 7.0) == pytest.approx((1 + r + r * r / 3) * np.exp(-r), rel=1e-13)
     with pytest.raises(ValueError, match="kernel"):
-        correlation("matern", 1.0, 1.0)
+        correlation("gm7", 1.0, 1.0)
     with pytest.raises(ValueError, match="length_m"):
         correlation("gm1", 1.0, 0.0)
 
