@@ -150,16 +150,22 @@ def scenario_lines(sc: dict) -> list[str]:
     return lines
 
 
+def bound_text(sc: dict) -> str:
+    """``, full-state PCRLB A m (first-order misfit), B m (second-order), C m (Gaussian misfit, ...)``, or ''."""
+    bound = sc.get("pcrlb_rmse_m")
+    if not bound:
+        return ""
+    estimated = sc.get("pcrlb_noise") == "estimated"
+    if not (sc.get("pcrlb_smooth_rmse_m") and sc.get("pcrlb_gaussian_rmse_m")):
+        return f", full-state PCRLB {bound:.0f} m" + (" (noise model estimated from the data)" if estimated else "")
+    return (f", full-state PCRLB {bound:.0f} m (first-order misfit), {sc['pcrlb_smooth_rmse_m']:.0f} m (second-order), "
+            f"{sc['pcrlb_gaussian_rmse_m']:.0f} m (Gaussian misfit"
+            + ("; noise model estimated from the data)" if estimated else ", the world's own)"))
+
+
 def print_table(results: dict) -> None:
     for name, sc in results["scenarios"].items():
-        bound = sc.get("pcrlb_rmse_m")
-        print(f"\n{name}: {len(results['seeds'])} seed(s)"
-              + (f", full-state PCRLB {bound:.0f} m" if bound else "")
-              + (" (noise model estimated from the data)" if sc.get("pcrlb_noise") == "estimated" else "")
-              + (f" (first-order misfit), {sc['pcrlb_smooth_rmse_m']:.0f} m (second-order), "
-                 f"{sc['pcrlb_gaussian_rmse_m']:.0f} m (Gaussian misfit"
-                 + (", the world's own)" if sc.get("pcrlb_noise") != "estimated" else ", estimated)")
-                 if bound and sc.get("pcrlb_gaussian_rmse_m") and sc.get("pcrlb_smooth_rmse_m") else "")
+        print(f"\n{name}: {len(results['seeds'])} seed(s)" + bound_text(sc)
               + (f", gradient along track {sc['gradient_rms_mgal_per_km']:.2f} mGal/km" if sc.get("gradient_rms_mgal_per_km") else ""))
         for line in scenario_lines(sc):
             print(line)
