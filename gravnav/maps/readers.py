@@ -641,12 +641,21 @@ def read_map(path_or_name: str | os.PathLike, **kw) -> GravityMap:
     :func:`read_netcdf_grid`; anything else -> :func:`read_ascii_grid`. A bare file name
     is looked up with :func:`gravnav.data_path.find_data_file`. Keyword arguments go
     to the chosen reader; every reader takes ``region=(lon_min, lon_max, lat_min,
-    lat_max)`` [deg], a geographic crop applied before the projection.
+    lat_max)`` [deg], a geographic crop applied before the projection. The result is
+    kept in the map cache (:mod:`gravnav.maps.map_cache`): a second read of the same
+    file with the same arguments, in any process, loads it without the reader.
     """
     path = _resolve(path_or_name)
-    stem = path.name.lower()
     if needs_region(path) and kw.get("region") is None:
         raise ValueError(f"{path}: the global EIGEN-6C4 grid needs region=(lon_min, lon_max, lat_min, lat_max)")
+    from gravnav.maps.map_cache import cached_read
+
+    return cached_read(path, kw, lambda: _read_map_file(path, **kw))
+
+
+def _read_map_file(path: Path, **kw) -> GravityMap:
+    """:func:`read_map` without the cache."""
+    stem = path.name.lower()
     try:
         if stem.startswith("tasman"):
             return read_tasman_grid(path, **kw)
