@@ -25,8 +25,9 @@ no-measurement INS covariance) and
 ``Cov(z_i, z_j) = H_i Cov(x_i, z_j) + C_e[i, j] + sigma_b^2 + sigma_v^2 delta_ij``.
 ``S_k`` is the leading block of ``S_{K-1}``, so one Cholesky factor ``L`` serves
 every k: ``B_k S_k^{-1} B_k^T = X^T X`` with ``X = L_k^{-1} B_k^T`` (a triangular
-solve per sample, position rows only: ``O(K^3)`` in all, about a second for 700
-samples).
+solve per sample, position rows only: ``O(K^3)`` in all, 0.2 s for 700 samples;
+memory three ``K x K`` matrices, so :func:`gravnav.experiment.bound.accuracy_bounds`
+skips it beyond :data:`MAX_SAMPLES`).
 
 When ``C_e`` is the covariance of a Gauss–Markov process (``exp(-d / L)``, or the
 second-order ``(1 + beta d) exp(-beta d)``) this is exactly
@@ -47,6 +48,9 @@ import numpy as np
 
 from gravnav.map_error_process import LAMBDA_L, MAP_ERROR_MODELS
 from gravnav.pcrlb import IntervalTransitions, PcrlbResult, _check_grad, _check_sigma, _ins_prior, _start
+
+#: The largest number of samples the bound is computed for (three K x K float64 matrices: 216 MB at 3000).
+MAX_SAMPLES = 3000
 
 #: Correlation shapes ``rho(d)`` by name; each falls to 1/e at its length ``L``.
 KERNELS = ("gaussian", *MAP_ERROR_MODELS)
@@ -129,7 +133,6 @@ def pcrlb_correlated_misfit(
         ``covariance`` of shape (K, 2, 2): the bound on the horizontal position error [m^2].
     """
     K = ins.n_samples
-    n = ins.n_states
     g = _check_grad(grad, K)
     C_e = np.asarray(misfit_covariance, dtype=float)
     if C_e.shape != (K, K) or not np.all(np.isfinite(C_e)):
@@ -138,41 +141,26 @@ def pcrlb_correlated_misfit(
     if sig_v == 0.0:
         raise ValueError("sigma_v_mgal must be > 0")
     sig_b = _check_sigma("bias_sigma_mgal", bias_sigma_mgal, allow_none=True)
-    P = _ins_prior(ins, P0).astype(float)
     from scipy.linalg import cholesky, solve_triangular
 
+    P0 = _ins_prior(ins, P0).astype(float)
     valid = np.all(np.isfinite(g), axis=1)
     m = int(valid.sum())
-    G = np.zeros((n, m))  # Cov(x_k, z_j) of the INS part, j <= k (columns: the measured samples)
-    S = np.zeros((m, m))  # Cov(z_i, z_j), lower triangle of the INS part first
-    B_pos = np.zeros((K, 2, m))
-    prior_pos = np.zeros((K, 2, 2))
-    n_seen = np.zeros(K, dtype=int)
-    col = 0
-    for k in range(K):
-        if k:
-            P = ins.phi[k - 1] @ P @ ins.phi[k - 1].T + ins.qd[k - 1]
-            P = 0.5 * (P + P.T)
-            G[:, :col] = ins.phi[k - 1] @ G[:, :col]
+    S = np.zeros((m, m))  # Cov(z_i, z_j); the INS part row by row (lower triangle) in the first pass
+    for k, P, G, col in _prior_pass(ins, P0, g, valid):
         if valid[k]:
-            h = -g[k]
-            G[:, col] = P[:, :2] @ h
-            S[col, : col + 1] = h @ G[:2, : col + 1]
-            col += 1
-        B_pos[k] = G[:2]
-        prior_pos[k] = P[:2, :2]
-        n_seen[k] = col
+            S[col - 1, :col] = -g[k] @ G[:2, :col]
     S = np.tril(S) + np.tril(S, -1).T
     S += C_e[np.ix_(valid, valid)] + np.eye(m) * sig_v**2
     if sig_b is not None:
         S += sig_b**2
     L = cholesky(S, lower=True) if m else S
-    cov = prior_pos.copy()
-    for k in range(K):
-        mk = n_seen[k]
-        if mk:
-            X = solve_triangular(L[:mk, :mk], B_pos[k, :, :mk].T, lower=True, check_finite=False)
-            cov[k] = prior_pos[k] - X.T @ X
+    cov = np.empty((K, 2, 2))
+    for k, P, G, col in _prior_pass(ins, P0, g, valid):  # again, now with the factor: nothing K x K x n is kept
+        cov[k] = P[:2, :2]
+        if col:
+            X = solve_triangular(L[:col, :col], G[:2, :col].T, lower=True, check_finite=False)
+            cov[k] -= X.T @ X
     cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
     return PcrlbResult(label="full-state, misfit of given covariance", covariance=cov,
                        match_start=_start(match_start, K))
@@ -200,3 +188,21 @@ def grid_field_covariance_at(grid, positions, sigma_mgal: float, length_m: float
             d = np.hypot(xa[:, None] - xb[None, :], ya[:, None] - yb[None, :])
             C += (wa[:, None] * wb[None, :]) * correlation(kernel, d, length_m)
     return float(sigma_mgal) ** 2 * C
+
+
+def _prior_pass(ins: IntervalTransitions, P0: np.ndarray, g: np.ndarray, valid: np.ndarray):
+    """Yield ``(k, P_k, G_k, m_k)``: the prior INS covariance, ``Cov(x_k, z_j)`` of the INS part for the
+    ``m_k`` measured samples ``j <= k`` (columns ``:m_k``; the array is reused), and ``m_k``."""
+    n = ins.n_states
+    G = np.zeros((n, int(valid.sum())))
+    P = P0
+    col = 0
+    for k in range(ins.n_samples):
+        if k:
+            P = ins.phi[k - 1] @ P @ ins.phi[k - 1].T + ins.qd[k - 1]
+            P = 0.5 * (P + P.T)
+            G[:, :col] = ins.phi[k - 1] @ G[:, :col]
+        if valid[k]:
+            G[:, col] = P[:, :2] @ -g[k]
+            col += 1
+        yield k, P, G, col

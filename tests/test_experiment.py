@@ -106,3 +106,12 @@ def test_experiment_writes_results_and_report(tmp_path):
     res1 = run_experiment("strong", seeds=2, seed0=0, out=tmp_path / "run1", matchers=["ins", "tercom"],
                           overrides=SHORT, workers=1, quiet=True)
     assert res1["matchers"]["tercom"]["per_seed"][1]["rmse_m"] == row["per_seed"][1]["rmse_m"]
+
+
+def test_the_gaussian_bound_is_skipped_beyond_its_sample_limit(monkeypatch):
+    """Its memory grows as K^2: a run with more matching samples than the limit reports None, the others as usual."""
+    import gravnav.experiment.bound as bound
+
+    monkeypatch.setattr(bound, "MAX_SAMPLES", 50)
+    r = run_task(load_scenario("strong", SHORT), 0, (Case("ins", "ins"),))
+    assert r["bounds"]["pcrlb_gaussian_rmse_m"] is None and r["bounds"]["pcrlb_rmse_m"] > 0

@@ -35,7 +35,8 @@ the reference grid's nodes, read bilinearly (``grid_field_covariance_at``), over
 and lower than both Markov stand-ins (measured, 10 seeds: paper-sim 445 / 349 / 253 m
 first-order / smooth / Gaussian). For a cruise it takes the estimated sigma and 1/e
 length in a Gaussian shape (an assumption about the real misfit's shape, labelled
-estimated like the others).
+estimated like the others). Beyond ``MAX_SAMPLES`` matching samples it is not
+computed (None: its memory grows as the square of the samples).
 
 In both, the misfit estimated from the samples is returned (``misfit``) so a
 simulated world shows how well the estimator recovers its known truth. The white
@@ -56,7 +57,12 @@ from gravnav.pcrlb import (
     pcrlb_random_walk_2d,
     pcrlb_white,
 )
-from gravnav.pcrlb_correlated import field_covariance_at, grid_field_covariance_at, pcrlb_correlated_misfit
+from gravnav.pcrlb_correlated import (
+    MAX_SAMPLES,
+    field_covariance_at,
+    grid_field_covariance_at,
+    pcrlb_correlated_misfit,
+)
 from gravnav.sampling import MatchingSample
 from gravnav.world.ins import InsErrorModel
 
@@ -142,7 +148,7 @@ def accuracy_bounds(world, samples: list[MatchingSample], *, score_from: int, pe
         trans, grad, dist, sigma_map_mgal=max(sigma_map, 1e-6), map_corr_m=noise["corr_1e_m"],
         sigma_v_mgal=sigma_v, bias_sigma_mgal=noise["datum_sigma"], match_start=score_from, map_error_model="gm2",
     )
-    gaussian = pcrlb_correlated_misfit(
+    gaussian = None if len(samples) > MAX_SAMPLES else pcrlb_correlated_misfit(  # O(K^2) memory
         trans, grad, _gaussian_misfit_covariance(world, p_true, noise), sigma_v_mgal=sigma_v,
         bias_sigma_mgal=noise["datum_sigma"], match_start=score_from,
     )
@@ -155,7 +161,7 @@ def accuracy_bounds(world, samples: list[MatchingSample], *, score_from: int, pe
     out = {
         "pcrlb_rmse_m": _scored_rmse(full, scored, score_from),
         "pcrlb_smooth_rmse_m": _scored_rmse(smooth, scored, score_from),
-        "pcrlb_gaussian_rmse_m": _scored_rmse(gaussian, scored, score_from),
+        "pcrlb_gaussian_rmse_m": None if gaussian is None else _scored_rmse(gaussian, scored, score_from),
         "pcrlb_white_rmse_m": _scored_rmse(white, scored, score_from),
         "pcrlb_rw_rmse_m": _scored_rmse(rw, scored, score_from),
         "pcrlb_noise": noise["source"],

@@ -3,7 +3,10 @@
 ``results.json`` (schema ``gravnav.results/1``)::
 
     run_id, created, git_revision, preset, description, seeds,
-    scenarios: {NAME: {config, pcrlb_rmse_m, pcrlb_white_rmse_m, pcrlb_rw_rmse_m,
+    scenarios: {NAME: {config, pcrlb_rmse_m (first-order misfit), pcrlb_smooth_rmse_m
+                       (second-order), pcrlb_gaussian_rmse_m (the misfit's Gaussian covariance:
+                       the simulated world's own bound; None beyond its sample limit),
+                       pcrlb_white_rmse_m, pcrlb_rw_rmse_m,
                        pcrlb_noise ("truth" | "estimated"), gradient_rms_mgal_per_km,
                        score_on ("grid" | "all"), misfit_estimated (the misfit model of
                        measured minus map along the true track, seed means; gravnav.misfit),
