@@ -139,6 +139,14 @@ def _nan_rms(stack: np.ndarray) -> np.ndarray:
         return np.where(n > 0, np.sqrt(ss.sum(axis=0) / np.maximum(n, 1)), np.nan)
 
 
+def _seed_mean(tracks: dict[int, dict], seeds, key: str) -> np.ndarray | None:
+    """The per-sample mean over the seeds of the track ``key`` (a bound), or None where no seed has it."""
+    per_seed = [tracks[s][key] for s in seeds if key in tracks[s]]
+    if not per_seed:
+        return None
+    return np.nanmean(_padded(per_seed), axis=0) if len(per_seed) > 1 else np.asarray(per_seed[0], float)
+
+
 def _is_ins(label: str, row: dict) -> bool:
     return row.get("matcher", label) == "ins"
 
@@ -276,10 +284,7 @@ def plot_errors(out_dir: Path, results: dict, scenario: str, *, tracks=None, log
     for label in labels:
         errs = [horizontal_error(tracks[s][label], tracks[s]["truth"]) for s in seeds if label in tracks[s]]
         curves[label] = _nan_rms(_padded(errs))
-    bound = None
-    pcs = [tracks[s]["pcrlb"] for s in seeds if "pcrlb" in tracks[s]]
-    if pcs:
-        bound = np.nanmean(_padded(pcs), axis=0) if len(pcs) > 1 else np.asarray(pcs[0], float)
+    bound, exact = (_seed_mean(tracks, seeds, key) for key in ("pcrlb", "pcrlb_gaussian"))
     plt = _plt()
     fig, ax = plt.subplots(figsize=(11, 5), constrained_layout=True)
     for label, e in curves.items():
@@ -287,10 +292,16 @@ def plot_errors(out_dir: Path, results: dict, scenario: str, *, tracks=None, log
         name = f"{label} (RMSE {row['rmse_m']:.0f} m)" if row and row.get("rmse_m") is not None else label
         ax.plot(np.arange(len(e)), e, "-", color=colours[label], lw=1.2, label=name)
     if bound is not None:
-        ax.plot(np.arange(len(bound)), bound, "--", color="black", lw=1.6, label="full-state PCRLB")
+        ax.plot(np.arange(len(bound)), bound, "--", color="black", lw=1.6,
+                label="full-state PCRLB" + (" (first-order misfit)" if exact is not None else ""))
+    if exact is not None:
+        ax.plot(np.arange(len(exact)), exact, ":", color="black", lw=1.6,
+                label="full-state PCRLB, Gaussian misfit" + (" (estimated)" if sc.get("pcrlb_noise") == "estimated"
+                                                             else " (the world's own)"))
     score_from = int(sc.get("config", {}).get("experiment", {}).get("score_from", DEFAULT_SCORE_FROM))
     ax.axvline(score_from, color="0.4", ls=":", lw=1.0, label=f"scoring starts (sample {score_from})")
-    values = np.concatenate([c[np.isfinite(c) & (c > 0)] for c in [*curves.values(), *([bound] if bound is not None else [])]])
+    values = np.concatenate([c[np.isfinite(c) & (c > 0)] for c in [*curves.values(), *(b for b in (bound, exact)
+                                                                                        if b is not None)]])
     if log_y is None:
         log_y = bool(values.size) and np.percentile(values, 99) > 10**1.5 * max(np.percentile(values, 1), 1e-9)
     if log_y and values.size:

@@ -124,7 +124,8 @@ def accuracy_bounds(world, samples: list[MatchingSample], *, score_from: int, pe
         ``pcrlb_noise`` ("truth" or "estimated": where the bound's noise model comes
         from), ``gradient_rms_mgal_per_km`` along the true track, ``misfit`` (the
         estimated misfit model as a dict, or None); with ``per_sample`` also
-        ``pcrlb_per_sample_m`` (sqrt of the trace at every sample).
+        ``pcrlb_per_sample_m`` (sqrt of the trace at every sample) and, where computed,
+        ``pcrlb_gaussian_per_sample_m``.
     """
     from gravnav.scenario.world import latitude_of
 
@@ -170,4 +171,6 @@ def accuracy_bounds(world, samples: list[MatchingSample], *, score_from: int, pe
     }
     if per_sample:
         out["pcrlb_per_sample_m"] = full.rmse_bound_m
+        if gaussian is not None:
+            out["pcrlb_gaussian_per_sample_m"] = gaussian.rmse_bound_m
     return out

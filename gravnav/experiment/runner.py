@@ -177,6 +177,8 @@ def assemble_task(world: World, samples: list[MatchingSample], runs: list[Matche
     bounds = accuracy_bounds(world, samples, score_from=score_from, per_sample=True,
                              scored=scored_mask(len(samples), score_from=score_from, on_grid=on_grid, score_on=exp.score_on))
     tracks["pcrlb"] = bounds.pop("pcrlb_per_sample_m")
+    if "pcrlb_gaussian_per_sample_m" in bounds:
+        tracks["pcrlb_gaussian"] = bounds.pop("pcrlb_gaussian_per_sample_m")
     misfit = bounds.pop("misfit", None)
     return {"scenario": world.config.name, "seed": int(world.seed), "rows": rows, "bounds": bounds, "tracks": tracks,
             "misfit": misfit}
