@@ -484,3 +484,29 @@ def test_recorder_stops_cleanly_on_sigterm(router, tmp_path):
     s = summarize(out)
     assert s["complete"] and s["has_summary"] and s["messages"] == 10 and s["gaps"] == 0
     assert statuses.of("status")[-1].detail["count_gravity"] == 10
+
+
+def test_a_session_in_segments_counts_a_message_recorded_in_both_once(tmp_path):
+    """The resend after a recorder's restart puts a message in two segments: info and summary count it once."""
+    from services.files.segments import iter_recorded
+
+    sim = Stamper(run_id=RUN, publisher=SIM)
+    msgs = [sim.make(GravitySample, **epoch_payloads(i)[2]) for i in range(6)]
+    with McapSessionWriter(tmp_path / "session.mcap", metadata={"run_id": RUN}) as w:
+        for i in range(4):
+            w.write(keys.sensor_gravity(RUN), encode(msgs[i]), "gravity", 10 + i, msgs[i].stamp_ns, msgs[i].seq)
+    with McapSessionWriter(tmp_path / "session-1.mcap", metadata={"run_id": RUN}) as w:
+        for i in range(2, 6):  # 2 and 3 again (published again, as they were), then 4 and 5
+            w.write(keys.sensor_gravity(RUN), encode(msgs[i]), "gravity", 20 + i, msgs[i].stamp_ns, msgs[i].seq)
+    from services.files.mcap_reader import summarize_files
+
+    s = summarize_files([tmp_path / "session.mcap", tmp_path / "session-1.mcap"])
+    assert s["messages"] == 6 and s["repeated"] == 2 and s["gaps"] == 0
+    assert [f["messages"] for f in s["files"]] == [4, 2] and [f["repeated"] for f in s["files"]] == [0, 2]
+    row = next(r for r in s["streams"] if r["kind"] == "gravity")
+    assert (row["count"], row["duplicates"]) == (6, 0)
+    text = info_text(tmp_path / "session.mcap")
+    assert "2 segments" in text and "repeated:    2 messages recorded in two segments" in text
+    assert "6 over" in text.split("messages:")[1].split("\n")[0]
+    assert len(list(iter_recorded(tmp_path / "session.mcap"))) == 6  # the replay reads the same six
+    assert summarize(tmp_path / "session.mcap")["repeated"] == 0  # one file alone: nothing to compare with

@@ -10,6 +10,8 @@ too, through :func:`scan_records`, the truncation-tolerant walk that
 
 from __future__ import annotations
 
+import hashlib
+
 import io
 import os
 from typing import IO, Iterable, Iterator
@@ -258,28 +260,34 @@ def summarize_files(paths) -> dict:
 
     The file facts (``bytes``, ``complete``, ``problem``, ...) are those of the last
     file; ``files`` lists each file's own (``path``, ``bytes``, ``complete``,
-    ``problem``, ``messages``).
+    ``problem``, ``messages``, ``repeated``). A message recorded in two segments (the
+    source and the matchers publish again what a killed recorder had not flushed;
+    same topic, same bytes) is counted once, where it was first recorded, as
+    :func:`services.files.segments.iter_recorded` reads it; ``repeated`` counts the
+    others.
     """
-    summary = _Summary()
+    summary = _Summary(once=len(paths) > 1)
     files = []
     for path in paths:
         f, scan = scan_records(path)
         summary.schemas, summary.channels = {}, {}  # ids are per file
-        before = summary.messages
+        before, repeated_before = summary.messages, summary.repeated
         try:
             for record in scan:
                 summary.add(record)
         finally:
             f.close()
         files.append({"path": str(path), "bytes": scan.size, "complete": scan.complete, "problem": scan.problem,
-                      "messages": summary.messages - before})
+                      "messages": summary.messages - before, "repeated": summary.repeated - repeated_before})
     return {**summary.result(paths[-1], scan), "path": str(paths[0]), "files": files}
 
 
 class _Summary:
     """What :func:`summarize` gathers while it walks the records."""
 
-    def __init__(self):
+    def __init__(self, *, once: bool = False):
+        self._seen: set[tuple[str, bytes]] | None = set() if once else None  # (topic, digest) across segments
+        self.repeated = 0
         self.schemas: dict[int, Schema] = {}
         self.channels: dict[int, Channel] = {}
         self.topics: dict[str, dict] = {}
@@ -308,6 +316,12 @@ class _Summary:
         if channel is None:
             self.orphans += 1
             return
+        if self._seen is not None:
+            key = (channel.topic, hashlib.blake2b(record.data, digest_size=16).digest())
+            if key in self._seen:
+                self.repeated += 1
+                return
+            self._seen.add(key)
         self.messages += 1
         t = record.log_time
         self.start = t if self.start is None else min(self.start, t)
@@ -377,4 +391,5 @@ class _Summary:
             "gaps": self.tracker.gaps,
             "undecodable": self.undecodable,
             "orphan_messages": self.orphans,
+            "repeated": self.repeated,
         }

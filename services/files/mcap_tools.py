@@ -66,7 +66,8 @@ def info_text(path: str | os.PathLike) -> str:
         lines[0] = f"session:     {len(s['files'])} segments (a recorder restarted during the run), read as one"
         for row in s["files"]:
             state = "complete" if row["complete"] else f"INCOMPLETE: {row['problem']}"
-            lines.append(f"segment:     {row['path']} ({_size(row['bytes'])}, {row['messages']} messages, {state})")
+            again = f", {row['repeated']} already in an earlier segment" if row.get("repeated") else ""
+            lines.append(f"segment:     {row['path']} ({_size(row['bytes'])}, {row['messages']} messages{again}, {state})")
     lines.append(f"profile:     {s['profile'] or '-'}   library: {s['library'] or '-'}")
     if s["complete"]:
         index = "summary and chunk index" if s["has_summary"] and s["indexed"] else ("summary" if s["has_summary"] else "no summary")
@@ -80,6 +81,9 @@ def info_text(path: str | os.PathLike) -> str:
     lines.append(
         f"messages:    {s['messages']} over {s['duration_s']:.3f} s ({_iso(s['start_ns'])} .. {_iso(s['end_ns'])})"
     )
+    if s.get("repeated"):
+        lines.append(f"repeated:    {s['repeated']} messages recorded in two segments (published again after the "
+                     "recorder's restart), counted once")
     if s["topics"]:
         width = max(len(t) for t in s["topics"])
         # a channel of another encoding (the Foxglove JSON views) shows its schema name
