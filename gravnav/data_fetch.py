@@ -30,7 +30,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
-import pooch
+import platformdirs
 
 #: Environment variable holding one mirror base URL that replaces every origin.
 MIRROR_ENV_VAR = "GRAVNAV_DATA_URL"
@@ -161,11 +161,12 @@ CATALOGUE: dict[str, DataFile] = _entries(
 def user_cache_dir() -> Path:
     """The per-user download folder for data files (may not exist yet).
 
-    ``pooch.os_cache("gravnav") / "data"``: ``$XDG_CACHE_HOME/gravnav/data`` or
+    ``platformdirs.user_cache_dir("gravnav") / "data"`` (what ``pooch.os_cache`` returns;
+    pooch itself is imported only to download): ``$XDG_CACHE_HOME/gravnav/data`` or
     ``~/.cache/gravnav/data`` on Linux, ``~/Library/Caches/gravnav/data`` on macOS,
     the local app-data cache on Windows.
     """
-    return Path(pooch.os_cache("gravnav")) / "data"
+    return Path(platformdirs.user_cache_dir("gravnav")) / "data"
 
 
 def lookup(name: str) -> DataFile:
@@ -257,6 +258,8 @@ def fetch(
 
 def _retrieve(entry: DataFile, dest: Path, progressbar: bool | None, timeout: float) -> Path:
     """pooch's verified download of one entry into ``dest`` (nothing is fetched when a verified copy is there)."""
+    import pooch  # 0.11 s of CPU that every process locating a file would otherwise pay
+
     bar = _progress_bar(entry, progressbar)
     try:
         return Path(pooch.retrieve(

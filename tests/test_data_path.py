@@ -102,3 +102,14 @@ def test_real_data_files_are_found(name):
     p = find_data_file(name)
     assert p.is_file() and p.stat().st_size > 1000
 
+
+
+def test_finding_a_file_does_not_import_pooch():
+    """pooch (0.11 s of CPU) is for downloads only: every service locates its grid without it."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from gravnav.data_path import find_data_file; find_data_file('AK_gulf_grav.nc'); "
+            "print('pooch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    assert out == "False"
