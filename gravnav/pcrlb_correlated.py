@@ -1,7 +1,8 @@
 r"""The full-state PCRLB with a misfit of any covariance: Gaussian conditioning (ALGORITHM.md §7, §11).
 
 :func:`gravnav.pcrlb.pcrlb_full_state` needs the misfit (map error) as a Markov
-state, so it can only take a first- or second-order Gauss–Markov stand-in for it.
+state, so it can only take a Gauss–Markov stand-in for it (order 1 to 6,
+:mod:`gravnav.map_error_process`).
 A simulated world's map error is Gaussian-correlated (:mod:`gravnav.maps.synthetic`,
 ``C(r) = sigma^2 exp(-r^2 / (2 l^2))``), which no finite Markov state represents.
 This module computes the same bound without that restriction.
@@ -25,19 +26,22 @@ no-measurement INS covariance) and
 ``Cov(z_i, z_j) = H_i Cov(x_i, z_j) + C_e[i, j] + sigma_b^2 + sigma_v^2 delta_ij``.
 ``S_k`` is the leading block of ``S_{K-1}``, so one Cholesky factor ``L`` serves
 every k: ``B_k S_k^{-1} B_k^T = X^T X`` with ``X = L_k^{-1} B_k^T`` (a triangular
-solve per sample, position rows only: ``O(K^3)`` in all, 0.2 s for 700 samples;
+solve per sample, position rows only: ``O(K^3)`` in all; measured with the covariance's
+construction, 0.21 s for 481 samples and 0.49 s for 715 (``benchmarks/bench_maps.py``);
 memory three ``K x K`` matrices, so :func:`gravnav.experiment.bound.accuracy_bounds`
 skips it beyond :data:`MAX_SAMPLES`).
 
-When ``C_e`` is the covariance of a Gauss–Markov process (``exp(-d / L)``, or the
-second-order ``(1 + beta d) exp(-beta d)``) this is exactly
+When ``C_e`` is the covariance of a Gauss–Markov process (``exp(-d / L)``, the
+second-order ``(1 + beta d) exp(-beta d)``, or a higher order) this is exactly
 :func:`gravnav.pcrlb.pcrlb_full_state` (a test holds them together); with the
 Gaussian ``C_e`` of the simulated worlds it is that world's exact bound (along the
 true track, conditional on it), which the Markov stand-ins only approximate.
 
 :func:`along_track_covariance` builds ``C_e`` from the distance along track, as the
 Markov models do; :func:`field_covariance_at` builds it from the 2-D positions
-(a track that comes back near an earlier point meets the same error there).
+(a track that comes back near an earlier point meets the same error there), and
+:func:`grid_field_covariance_at` is the simulated error exactly: drawn at the grid's
+nodes and read bilinearly between them.
 """
 
 from __future__ import annotations
