@@ -179,18 +179,14 @@ def grid_field_covariance_at(grid, positions, sigma_mgal: float, length_m: float
     nodes the read field is piecewise bilinear, rougher than the nodes' smooth correlation
     at lags below a cell; this is its covariance exactly. Shape (K, K).
     """
-    p = np.asarray(positions, dtype=float)
-    i, j, tx, ty, inside = grid._cells(p)
+    x, y, w, inside = grid.bilinear_stencil(np.asarray(positions, dtype=float))
     if not np.all(inside):
         raise ValueError("every position must lie on the grid")
-    corners = []
-    for di, dj, w in ((0, 0, (1 - tx) * (1 - ty)), (0, 1, tx * (1 - ty)), (1, 0, (1 - tx) * ty), (1, 1, tx * ty)):
-        corners.append((grid.x0 + (j + dj) * grid.dx, grid.y0 + (i + di) * grid.dy, w))
-    C = np.zeros((p.shape[0], p.shape[0]))
-    for xa, ya, wa in corners:
-        for xb, yb, wb in corners:
-            d = np.hypot(xa[:, None] - xb[None, :], ya[:, None] - yb[None, :])
-            C += (wa[:, None] * wb[None, :]) * correlation(kernel, d, length_m)
+    C = np.zeros((x.shape[0], x.shape[0]))
+    for a in range(4):
+        for b in range(4):
+            d = np.hypot(x[:, None, a] - x[None, :, b], y[:, None, a] - y[None, :, b])
+            C += (w[:, None, a] * w[None, :, b]) * correlation(kernel, d, length_m)
     return float(sigma_mgal) ** 2 * C
 
 

@@ -182,6 +182,25 @@ class GravityMap:
         k = i * nx + j
         return flat.take(k), flat.take(k + 1), flat.take(k + nx), flat.take(k + (nx + 1))
 
+    def bilinear_stencil(self, p):
+        """The four nodes a bilinear read of ``p[..., 2]`` [m] combines, and their weights.
+
+        Returns
+        -------
+        x, y : ndarray, shape (..., 4)
+            Node coordinates [m], in the order ``(i, j), (i, j+1), (i+1, j), (i+1, j+1)``.
+        w : ndarray, shape (..., 4)
+            Weights (summing to 1): ``value = sum(w * m[nodes])``.
+        inside : ndarray of bool, shape (...)
+            Where ``p`` lies on the grid (elsewhere the stencil is that of node (0, 0)).
+        """
+        i, j, tx, ty, inside = self._cells(p)
+        di, dj = np.array([0, 0, 1, 1]), np.array([0, 1, 0, 1])
+        x = self.x0 + (j[..., None] + dj) * self.dx
+        y = self.y0 + (i[..., None] + di) * self.dy
+        w = np.stack([(1 - tx) * (1 - ty), tx * (1 - ty), (1 - tx) * ty, tx * ty], axis=-1)
+        return x, y, w, inside
+
     def value_and_gradient(self, p, method: Method | None = None):
         """Anomaly [mGal] and gradient ``[dm/dx, dm/dy]`` [mGal/m] at ``p[..., 2]`` [m].
 
