@@ -51,32 +51,23 @@ def map_cache(preset: str, repeats: int) -> dict:
 
 def bound(preset: str, repeats: int) -> dict:
     """Wall of the first-order full-state bound and of the Gaussian one of seed 0 (module docstring)."""
-    import numpy as np
-
-    from gravnav.experiment.bound import _gaussian_misfit_covariance, _noise_model
-    from gravnav.pcrlb import along_track_distance, ins_interval_transitions, interval_headings, pcrlb_full_state
+    from gravnav.experiment.bound import bound_inputs, gaussian_misfit_covariance, noise_model
+    from gravnav.pcrlb import pcrlb_full_state
     from gravnav.pcrlb_correlated import pcrlb_correlated_misfit
     from gravnav.scenario.config import load_scenario
-    from gravnav.scenario.world import build_world, latitude_of
-    from gravnav.world.ins import InsErrorModel
+    from gravnav.scenario.world import build_world
 
     world = build_world(load_scenario(preset), 0)
     samples = world.matching_samples()
-    traj, cfg = world.trajectory, world.config
-    idx = np.searchsorted(traj.t, np.array([s.t for s in samples]) - 1e-9)
-    p_true = traj.p[idx]
-    grad = world.reference.gradient(p_true)
-    trans = ins_interval_transitions(InsErrorModel(cfg.ins, latitude_of(world.reference)),
-                                     interval_headings(traj.heading, idx), traj.dt)
-    dist = along_track_distance(traj.p)[idx]
-    noise = _noise_model(world, None)
+    p_true, grad, trans, dist = bound_inputs(world, samples)
+    noise = noise_model(world, None)
     markov, gaussian = [], []
     for _ in range(repeats):
         t0 = time.perf_counter()
         pcrlb_full_state(trans, grad, dist, sigma_map_mgal=noise["sigma_map"], map_corr_m=noise["corr_m"],
                          sigma_v_mgal=noise["sigma_v"], bias_sigma_mgal=noise["datum_sigma"])
         t1 = time.perf_counter()
-        pcrlb_correlated_misfit(trans, grad, _gaussian_misfit_covariance(world, p_true, noise),
+        pcrlb_correlated_misfit(trans, grad, gaussian_misfit_covariance(world, p_true, noise),
                                 sigma_v_mgal=noise["sigma_v"], bias_sigma_mgal=noise["datum_sigma"])
         markov.append(t1 - t0)
         gaussian.append(time.perf_counter() - t1)

@@ -78,7 +78,7 @@ def sample_misfit(world, samples: list[MatchingSample], p_true: np.ndarray, dist
     return estimate_misfit(r, dist, label="estimated")
 
 
-def _noise_model(world, misfit: MisfitModel | None) -> dict:
+def noise_model(world, misfit: MisfitModel | None) -> dict:
     """Map-error sigma and correlation, white sigma and datum prior of the bound (module docstring)."""
     cfg = world.config
     if cfg.gravimeter.source == "track" and misfit is not None:
@@ -94,7 +94,7 @@ def _noise_model(world, misfit: MisfitModel | None) -> dict:
             "datum_sigma": max(cfg.belief.datum_sigma_mgal, abs(datum)) if datum != 0 else None}
 
 
-def _gaussian_misfit_covariance(world, p_true: np.ndarray, noise: dict) -> np.ndarray:
+def gaussian_misfit_covariance(world, p_true: np.ndarray, noise: dict) -> np.ndarray:
     """The misfit's covariance at the true positions [mGal^2]: the simulated field's, or the estimate's (docstring)."""
     length = max(float(noise["corr_1e_m"]), 1e-3)  # a white field (length 0): nodes independent
     sigma = max(float(noise["sigma_map"]), 0.0)
@@ -109,6 +109,31 @@ def _scored_rmse(result, scored: np.ndarray | None, score_from: int) -> float:
     if not scored.any():
         return float("nan")
     return float(np.sqrt(np.mean(result.rmse_bound_m[scored] ** 2)))
+
+
+def bound_inputs(world, samples: list[MatchingSample]):
+    """What every bound of ``world`` is computed from, at its matching samples.
+
+    Returns
+    -------
+    p_true : ndarray, shape (K, 2)
+        True positions [m].
+    grad : ndarray, shape (K, 2)
+        Reference-map gradient there [mGal/m].
+    trans : IntervalTransitions
+        The simulator's INS error model composed over each interval along the true headings.
+    dist : ndarray, shape (K,)
+        Distance along the true track [m].
+    """
+    from gravnav.scenario.world import latitude_of
+
+    cfg = world.config
+    traj = world.trajectory
+    idx = np.searchsorted(traj.t, np.array([s.t for s in samples]) - 1e-9)
+    p_true = traj.p[idx]
+    model = InsErrorModel(cfg.ins, latitude_of(world.reference))
+    trans = ins_interval_transitions(model, interval_headings(traj.heading, idx), traj.dt)
+    return p_true, world.reference.gradient(p_true), trans, along_track_distance(traj.p)[idx]
 
 
 def accuracy_bounds(world, samples: list[MatchingSample], *, score_from: int, per_sample: bool = False,
@@ -127,19 +152,10 @@ def accuracy_bounds(world, samples: list[MatchingSample], *, score_from: int, pe
         ``pcrlb_per_sample_m`` (sqrt of the trace at every sample) and, where computed,
         ``pcrlb_gaussian_per_sample_m``.
     """
-    from gravnav.scenario.world import latitude_of
-
-    cfg = world.config
     traj = world.trajectory
-    t = np.array([s.t for s in samples])
-    idx = np.searchsorted(traj.t, t - 1e-9)
-    p_true = traj.p[idx]
-    grad = world.reference.gradient(p_true)
-    model = InsErrorModel(cfg.ins, latitude_of(world.reference))
-    trans = ins_interval_transitions(model, interval_headings(traj.heading, idx), traj.dt)
-    dist = along_track_distance(traj.p)[idx]
+    p_true, grad, trans, dist = bound_inputs(world, samples)
     misfit = sample_misfit(world, samples, p_true, dist)
-    noise = _noise_model(world, misfit)
+    noise = noise_model(world, misfit)
     sigma_v, sigma_map = noise["sigma_v"], noise["sigma_map"]
     full = pcrlb_full_state(
         trans, grad, dist, sigma_map_mgal=max(sigma_map, 1e-6), map_corr_m=noise["corr_m"],
@@ -150,7 +166,7 @@ def accuracy_bounds(world, samples: list[MatchingSample], *, score_from: int, pe
         sigma_v_mgal=sigma_v, bias_sigma_mgal=noise["datum_sigma"], match_start=score_from, map_error_model="gm2",
     )
     gaussian = None if len(samples) > MAX_SAMPLES else pcrlb_correlated_misfit(  # O(K^2) memory
-        trans, grad, _gaussian_misfit_covariance(world, p_true, noise), sigma_v_mgal=sigma_v,
+        trans, grad, gaussian_misfit_covariance(world, p_true, noise), sigma_v_mgal=sigma_v,
         bias_sigma_mgal=noise["datum_sigma"], match_start=score_from,
     )
     white = pcrlb_white(trans, grad, sigma_map_mgal=sigma_map, sigma_v_mgal=sigma_v, bias_sigma_mgal=noise["datum_sigma"],
