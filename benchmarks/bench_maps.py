@@ -67,7 +67,7 @@ def bound(preset: str, repeats: int) -> dict:
         pcrlb_full_state(trans, grad, dist, sigma_map_mgal=noise["sigma_map"], map_corr_m=noise["corr_m"],
                          sigma_v_mgal=noise["sigma_v"], bias_sigma_mgal=noise["datum_sigma"])
         t1 = time.perf_counter()
-        pcrlb_correlated_misfit(trans, grad, gaussian_misfit_covariance(world, p_true, noise),
+        pcrlb_correlated_misfit(trans, grad, gaussian_misfit_covariance(world, p_true, noise, dist),
                                 sigma_v_mgal=noise["sigma_v"], bias_sigma_mgal=noise["datum_sigma"])
         markov.append(t1 - t0)
         gaussian.append(time.perf_counter() - t1)

@@ -137,3 +137,53 @@ def _order_n_blocks(n: int, sigma2: float, u: float):
     Phi = np.ascontiguousarray(E[n:, n:].T)
     Q = Phi @ E[:n, n:]
     return Phi, 0.5 * (Q + Q.T), sigma2 * P1
+
+
+def sample_along_track(model: str, sigma_mgal: float, correlation_m: float, distance, rng: np.random.Generator,
+                       *, nodes_per_length: int = 200) -> np.ndarray:
+    r"""One draw of the map-error process ``model`` at the distances along track ``distance`` [mGal].
+
+    The process is simulated exactly (``x_{j+1} = \Phi x_j + w_j``, ``w_j ~ N(0, Q)``, from
+    ``x_0 ~ N(0, P_\infty)``: stationary) at nodes every ``h = L / nodes_per_length`` along
+    the track and read linearly between them (the nodes are 200 to the 1/e length by
+    default: the interpolation's loss of variance between nodes is below 0.5% for gm1 and
+    far less for the smooth orders). A world whose misfit is this process (``world.
+    map_error_process``) is one whose misfit *is* the marginalized filter's model, so its
+    bound is the filter's exact one.
+
+    Parameters
+    ----------
+    model : {"gm1", ..., "gm6"}
+    sigma_mgal : float
+        Standard deviation [mGal], >= 0.
+    correlation_m : float
+        1/e distance ``L`` [m], > 0.
+    distance : array_like, shape (T,)
+        Non-decreasing distance along the track [m] (:func:`gravnav.pcrlb.along_track_distance`).
+    rng : numpy.random.Generator
+    nodes_per_length : int
+        Nodes per 1/e length.
+
+    Returns
+    -------
+    ndarray, shape (T,)
+    """
+    check_model(model)
+    if not (sigma_mgal >= 0 and correlation_m > 0 and nodes_per_length >= 1):
+        raise ValueError("sample_along_track: sigma_mgal >= 0, correlation_m > 0 and nodes_per_length >= 1")
+    s = np.asarray(distance, dtype=float)
+    if s.size == 0 or sigma_mgal == 0:
+        return np.zeros(s.shape)
+    h = correlation_m / nodes_per_length
+    nodes = s[0] + h * np.arange(int(math.ceil((s[-1] - s[0]) / h)) + 2)
+    Phi, Q, P_inf = map_error_blocks(model, sigma_mgal**2, correlation_m, h)
+    n = Phi.shape[0]
+    jitter = 1e-12 * sigma_mgal**2 * np.eye(n)
+    lq, lp = np.linalg.cholesky(Q + jitter), np.linalg.cholesky(P_inf + jitter)
+    w = rng.standard_normal((len(nodes) + 1, n))
+    x = lp @ w[0]
+    e = np.empty(len(nodes))
+    for j in range(len(nodes)):  # a recursion over the nodes (a few thousand), not over particles
+        e[j] = x[0]
+        x = Phi @ x + lq @ w[j + 1]
+    return np.interp(s, nodes, e)

@@ -267,6 +267,7 @@ def plot_errors(out_dir: Path, results: dict, scenario: str, *, tracks=None, log
         Logarithmic error axis; None chooses it when the curves span more than
         1.5 decades.
     """
+    from gravnav.experiment.results import exact_bound_label
     from gravnav.experiment.runner import DEFAULT_SCORE_FROM
 
     sc = results["scenarios"][scenario]
@@ -296,8 +297,7 @@ def plot_errors(out_dir: Path, results: dict, scenario: str, *, tracks=None, log
                 label="full-state PCRLB" + (" (first-order misfit)" if exact is not None else ""))
     if exact is not None:
         ax.plot(np.arange(len(exact)), exact, ":", color="black", lw=1.6,
-                label="full-state PCRLB, Gaussian misfit" + (" (estimated)" if sc.get("pcrlb_noise") == "estimated"
-                                                             else " (the world's own)"))
+                label=f"full-state PCRLB ({exact_bound_label(sc)})")
     score_from = int(sc.get("config", {}).get("experiment", {}).get("score_from", DEFAULT_SCORE_FROM))
     ax.axvline(score_from, color="0.4", ls=":", lw=1.0, label=f"scoring starts (sample {score_from})")
     values = np.concatenate([c[np.isfinite(c) & (c > 0)] for c in [*curves.values(), *(b for b in (bound, exact)

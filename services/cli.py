@@ -152,6 +152,8 @@ def scenario_lines(sc: dict) -> list[str]:
 
 def bound_text(sc: dict) -> str:
     """``, full-state PCRLB A m (first-order misfit), B m (second-order), C m (Gaussian misfit, ...)``, or ''."""
+    from gravnav.experiment.results import exact_bound_label
+
     bound = sc.get("pcrlb_rmse_m")
     if not bound:
         return ""
@@ -159,8 +161,8 @@ def bound_text(sc: dict) -> str:
     if not (sc.get("pcrlb_smooth_rmse_m") and sc.get("pcrlb_gaussian_rmse_m")):
         return f", full-state PCRLB {bound:.0f} m" + (" (noise model estimated from the data)" if estimated else "")
     return (f", full-state PCRLB {bound:.0f} m (first-order misfit), {sc['pcrlb_smooth_rmse_m']:.0f} m (second-order), "
-            f"{sc['pcrlb_gaussian_rmse_m']:.0f} m (Gaussian misfit"
-            + ("; noise model estimated from the data)" if estimated else ", the world's own)"))
+            f"{sc['pcrlb_gaussian_rmse_m']:.0f} m ("
+            + ("Gaussian misfit; noise model estimated from the data)" if estimated else exact_bound_label(sc) + ")"))
 
 
 def print_table(results: dict) -> None:

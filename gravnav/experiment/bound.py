@@ -35,7 +35,10 @@ the reference grid's nodes, read bilinearly (``grid_field_covariance_at``), over
 and lower than both Markov stand-ins (measured, 10 seeds: paper-sim 445 / 349 / 253 m
 first-order / smooth / Gaussian). For a cruise it takes the estimated sigma and 1/e
 length in a Gaussian shape (an assumption about the real misfit's shape, labelled
-estimated like the others). Beyond ``MAX_SAMPLES`` matching samples it is not
+estimated like the others). In a diagnostic world whose misfit is a Markov process
+along the track (``world.map_error_process = "gmN"``) it is that process's covariance
+(``pcrlb_gaussian_kernel`` says which): the exact bound of the matching ``mpf`` model,
+which shows the filter's own efficiency apart from any model mismatch. Beyond ``MAX_SAMPLES`` matching samples it is not
 computed (None: its memory grows as the square of the samples).
 
 In both, the misfit estimated from the samples is returned (``misfit``) so a
@@ -59,6 +62,7 @@ from gravnav.pcrlb import (
 )
 from gravnav.pcrlb_correlated import (
     MAX_SAMPLES,
+    along_track_covariance,
     field_covariance_at,
     grid_field_covariance_at,
     pcrlb_correlated_misfit,
@@ -94,10 +98,25 @@ def noise_model(world, misfit: MisfitModel | None) -> dict:
             "datum_sigma": max(cfg.belief.datum_sigma_mgal, abs(datum)) if datum != 0 else None}
 
 
-def gaussian_misfit_covariance(world, p_true: np.ndarray, noise: dict) -> np.ndarray:
-    """The misfit's covariance at the true positions [mGal^2]: the simulated field's, or the estimate's (docstring)."""
+def world_misfit_kernel(world) -> str:
+    """The shape of the misfit the Gaussian bound conditions on: ``"gaussian"`` or the world's ``"gmN"`` process."""
+    w = world.config.world
+    return "gaussian" if world.config.gravimeter.source == "track" or w.map_error_process == "field" \
+        else w.map_error_process
+
+
+def gaussian_misfit_covariance(world, p_true: np.ndarray, noise: dict, dist: np.ndarray | None = None) -> np.ndarray:
+    """The misfit's covariance at the true positions [mGal^2]: the simulated one, or the estimate's (docstring).
+
+    ``dist`` (distance along the true track [m]) is needed by a world whose misfit is a process along
+    the track (``world.map_error_process``): its covariance is that process's, exactly."""
     length = max(float(noise["corr_1e_m"]), 1e-3)  # a white field (length 0): nodes independent
     sigma = max(float(noise["sigma_map"]), 0.0)
+    kernel = world_misfit_kernel(world)
+    if noise["source"] == "truth" and kernel != "gaussian":
+        if dist is None:
+            raise ValueError("gaussian_misfit_covariance: a misfit along the track needs the distances (dist)")
+        return along_track_covariance(dist, sigma, length, kernel)
     if noise["source"] == "truth" and np.all(world.reference.contains(p_true)):
         return grid_field_covariance_at(world.reference, p_true, sigma, length)
     return field_covariance_at(p_true, sigma, length)
@@ -166,7 +185,7 @@ def accuracy_bounds(world, samples: list[MatchingSample], *, score_from: int, pe
         sigma_v_mgal=sigma_v, bias_sigma_mgal=noise["datum_sigma"], match_start=score_from, map_error_model="gm2",
     )
     gaussian = None if len(samples) > MAX_SAMPLES else pcrlb_correlated_misfit(  # O(K^2) memory
-        trans, grad, gaussian_misfit_covariance(world, p_true, noise), sigma_v_mgal=sigma_v,
+        trans, grad, gaussian_misfit_covariance(world, p_true, noise, dist), sigma_v_mgal=sigma_v,
         bias_sigma_mgal=noise["datum_sigma"], match_start=score_from,
     )
     white = pcrlb_white(trans, grad, sigma_map_mgal=sigma_map, sigma_v_mgal=sigma_v, bias_sigma_mgal=noise["datum_sigma"],
@@ -182,6 +201,7 @@ def accuracy_bounds(world, samples: list[MatchingSample], *, score_from: int, pe
         "pcrlb_white_rmse_m": _scored_rmse(white, scored, score_from),
         "pcrlb_rw_rmse_m": _scored_rmse(rw, scored, score_from),
         "pcrlb_noise": noise["source"],
+        "pcrlb_gaussian_kernel": world_misfit_kernel(world),
         "gradient_rms_mgal_per_km": float(np.sqrt(np.nanmean(np.sum(g_track**2, axis=-1))) * 1000.0),
         "misfit": None if misfit is None else misfit.to_dict(),
     }

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from gravnav.experiment.render import Block, Bullets, Details, Figure, Heading, Paragraph, Table, to_html, to_markdown
-from gravnav.experiment.results import PAPER_ABLATION, paper_reference_for
+from gravnav.experiment.results import PAPER_ABLATION, exact_bound_label, paper_reference_for
 
 #: The paper's ordering claim: PC-MAPF-GM < ICCP < TERCOM < INS in RMSE.
 PAPER_ORDER = ("pc-mapf-gm", "iccp", "tercom", "ins")
@@ -213,8 +213,7 @@ def results_table(sc: dict, paper: dict, n_seeds: int) -> Table:
         label = "**full-state PCRLB (estimated misfit)**" if sc.get("pcrlb_noise") == "estimated" else "**full-state PCRLB**"
         rows.append(tuple([label, f"**{bound:.0f}**"] + ["–"] * (len(header) - 2)))
         if sc.get("pcrlb_gaussian_rmse_m"):
-            label = "**full-state PCRLB, Gaussian misfit" + (" (estimated)**" if sc.get("pcrlb_noise") == "estimated"
-                                                            else " (the simulated world's)**")
+            label = f"**full-state PCRLB ({exact_bound_label(sc)})**"
             rows.append(tuple([label, f"**{sc['pcrlb_gaussian_rmse_m']:.0f}**"] + ["–"] * (len(header) - 2)))
     numeric = tuple(i > 0 and h != "bias (final mGal)" for i, h in enumerate(header))
     return Table(tuple(header), tuple(rows), numeric)
@@ -255,9 +254,11 @@ def scenario_notes(name: str, sc: dict, reference: str, paper: dict) -> list[Blo
                "labelled estimated: the truth of a real cruise is unknown)" if sc.get("pcrlb_noise") == "estimated" else "")
             + (f"; with the map error smooth at zero lag (second-order Gauss-Markov, the closer stand-in for a "
                f"Gaussian-correlated error) {sc['pcrlb_smooth_rmse_m']:.0f} m" if sc.get("pcrlb_smooth_rmse_m") else "")
-            + (f"; with the misfit's Gaussian covariance itself (no Markov stand-in: "
-               + ("the simulated error exactly, the bound of this world" if sc.get("pcrlb_noise") != "estimated"
-                  else "the estimated sigma and length in a Gaussian shape")
+            + (f"; with the misfit's own covariance (no stand-in: "
+               + ("the estimated sigma and length in a Gaussian shape" if sc.get("pcrlb_noise") == "estimated"
+                  else "the simulated error exactly, the bound of this world"
+                  + ("" if sc.get("pcrlb_gaussian_kernel", "gaussian") == "gaussian" else
+                     f", a {sc['pcrlb_gaussian_kernel']} process along the track: mpf's model, so its efficiency"))
                + f") {sc['pcrlb_gaussian_rmse_m']:.0f} m" if sc.get("pcrlb_gaussian_rmse_m") else "")
             + (f"; white-map-error bound {sc['pcrlb_white_rmse_m']:.0f} m (optimistic)" if sc.get("pcrlb_white_rmse_m") else "")
             + (f"; 2-D random-walk bound {sc['pcrlb_rw_rmse_m']:.0f} m (diagnostic only, not a bound for this world)"

@@ -7,7 +7,9 @@
                        (second-order), pcrlb_gaussian_rmse_m (the misfit's Gaussian covariance:
                        the simulated world's own bound; None beyond its sample limit),
                        pcrlb_white_rmse_m, pcrlb_rw_rmse_m,
-                       pcrlb_noise ("truth" | "estimated"), gradient_rms_mgal_per_km,
+                       pcrlb_noise ("truth" | "estimated"), pcrlb_gaussian_kernel ("gaussian", or the
+                       "gmN" of a world whose misfit is that process along the track),
+                       gradient_rms_mgal_per_km,
                        score_on ("grid" | "all"), misfit_estimated (the misfit model of
                        measured minus map along the true track, seed means; gravnav.misfit),
                        cruise (a real cruise: grid, spacing, region, records kept and why;
@@ -128,6 +130,14 @@ def aggregate_rows(per_seed: list[dict], step_ms_all: np.ndarray | None = None) 
     row["per_seed"] = per_seed
     row["summary"] = summary
     return row
+
+
+def exact_bound_label(sc: dict) -> str:
+    """What the Gaussian ("exact") bound of a results scenario ``sc`` conditions on, for tables and legends."""
+    if sc.get("pcrlb_noise") == "estimated":
+        return "Gaussian misfit, estimated"
+    kernel = sc.get("pcrlb_gaussian_kernel", "gaussian")
+    return "Gaussian misfit, the world's own" if kernel == "gaussian" else f"{kernel} misfit along track, the world's own"
 
 
 def mean_bounds(task_results: list[dict]) -> dict:

@@ -32,6 +32,7 @@ from typing import Any, Literal
 
 from gravnav.belief import Belief, BeliefConfig
 from gravnav.configio import ConfigError, from_dict, load_toml, merge, to_dict
+from gravnav.map_error_process import MAP_ERROR_MODELS
 from gravnav.world.gravimeter import GravimeterModel
 from gravnav.world.ins import InsGrade
 from gravnav.world.tracks import DEFAULT_MAX_SPEED_KN
@@ -116,13 +117,26 @@ class WorldConfig:
         Its correlation length [m].
     datum_offset_mgal : float
         Constant offset truth - map [mGal].
+    map_error_process : {"field", "gm1", ..., "gm6"}
+        ``"field"`` (default): the error is a Gaussian-correlated field on the map's grid
+        (:func:`gravnav.maps.synthetic.truth_field`), met wherever the track goes. ``"gmN"``:
+        a diagnostic world whose misfit is the order-N Markov process along the true track
+        (:func:`gravnav.map_error_process.sample_along_track`: the marginalized filter's own
+        model) with the same sigma and the same 1/e distance (``map_error_correlation_m``
+        times sqrt(2)); the truth field is then the map plus the datum, and the bound of
+        that world is the filter's exact one (its efficiency without model mismatch). Not a
+        field: a track that crosses itself meets two unrelated errors.
     """
 
     map_error_sigma_mgal: float = 1.0
     map_error_correlation_m: float = 5000.0
     datum_offset_mgal: float = 0.0
+    map_error_process: str = "field"
 
     def __post_init__(self):
+        if self.map_error_process not in ("field", *MAP_ERROR_MODELS):
+            raise ConfigError(f"world.map_error_process: must be 'field' or one of {', '.join(MAP_ERROR_MODELS)}, "
+                              f"got {self.map_error_process!r}")
         if self.map_error_sigma_mgal < 0:
             raise ConfigError("world.map_error_sigma_mgal: must be >= 0")
         if self.map_error_correlation_m <= 0:

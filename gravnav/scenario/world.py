@@ -3,7 +3,11 @@
 ``build_world(config, seed)`` draws, from independent child streams of
 ``numpy.random.SeedSequence(seed)``:
 
-1. the truth field = reference map + correlated map error (+ datum offset);
+1. the truth field = reference map + correlated map error (+ datum offset); with
+   ``world.map_error_process = "gmN"`` (a diagnostic world) the truth field is the map
+   plus the datum and the error is an order-N Markov process along the true track
+   (:func:`gravnav.map_error_process.sample_along_track`, same stream), added to
+   what the gravimeter reads;
 2. the INS errors along the true track (the simulator's own error model);
 3. the gravimeter noise, z = truth(p_true) + v.
 
@@ -33,6 +37,8 @@ from gravnav.conventions import knots_to_ms
 from gravnav.maps.grid import GravityMap
 from gravnav.maps.pyramid import MultiScaleMap
 from gravnav.maps import synthetic
+from gravnav.map_error_process import sample_along_track
+from gravnav.pcrlb import along_track_distance
 from gravnav.sampling import MatchingSample, MatchingSampler, RawEpoch
 from gravnav.scenario.config import ScenarioConfig
 from gravnav.scenario.reference import reference_maps  # noqa: F401  (re-exported for callers of this module)
@@ -212,8 +218,11 @@ def build_world(config: ScenarioConfig, seed: int, *, sensors: bool = True) -> W
     ss_map, ss_ins, ss_grav = np.random.SeedSequence(int(seed)).spawn(3)
     w = config.world
     measured = config.gravimeter.source == "track"
+    along_track = not measured and w.map_error_process != "field"
     if measured:
         truth = ref
+    elif along_track:  # the diagnostic world: the misfit is a Markov process along the true track
+        truth = ref.with_values(ref.values + float(w.datum_offset_mgal), name=f"{ref.name}-truth")
     else:
         truth = synthetic.truth_field(
             ref,
@@ -230,5 +239,10 @@ def build_world(config: ScenarioConfig, seed: int, *, sensors: bool = True) -> W
     if measured:
         z = measured_readings(track, traj) + config.gravimeter.systematic(traj.t)
     else:
-        z = config.gravimeter.measure(truth.interp(traj.p), traj.t, np.random.default_rng(ss_grav))
+        field = truth.interp(traj.p)
+        if along_track:
+            field = field + sample_along_track(w.map_error_process, w.map_error_sigma_mgal,
+                                               w.map_error_correlation_m * np.sqrt(2.0),
+                                               along_track_distance(traj.p), np.random.default_rng(ss_map))
+        z = config.gravimeter.measure(field, traj.t, np.random.default_rng(ss_grav))
     return World(config=config, seed=int(seed), maps=maps, truth=truth, trajectory=traj, ins=ins, z=z, track=track)
