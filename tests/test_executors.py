@@ -118,3 +118,16 @@ def test_local_workers_use_one_blas_thread_each():
         with open_executor("process", workers=2) as pool:
             assert pool is not None
             assert pool.submit(_blas_threads).result(timeout=60) == 1  # ...is cut to one in every worker
+
+
+def test_a_run_in_this_process_uses_one_blas_thread_and_gives_the_callers_back():
+    """``workers = 1`` runs here, under the workers' configuration, and restores the caller's on exit."""
+    from threadpoolctl import threadpool_limits
+
+    from gravnav.experiment.executors import open_executor
+
+    with threadpool_limits(limits=2):
+        with open_executor("process", workers=1) as pool:
+            assert pool is None
+            assert _blas_threads() == 1
+        assert _blas_threads() == 2

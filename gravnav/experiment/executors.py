@@ -56,7 +56,9 @@ def open_executor(kind: str = "process", *, workers: int | None = None, schedule
     kind : {"process", "dask"}
         ``process``: a local :class:`~concurrent.futures.ProcessPoolExecutor` of
         ``workers`` processes (None = :func:`default_workers`; 1 yields None: run in
-        this process). ``dask``: the cluster whose scheduler listens at ``scheduler``.
+        this process, with its BLAS limited to one thread as in a worker until the
+        context exits: measured, ``mpf`` on realistic-alaska 5.9 s with OpenBLAS's two
+        threads against 1.6 s with one, on an idle two-core machine). ``dask``: the cluster whose scheduler listens at ``scheduler``.
     workers : int, optional
         Local worker processes (``process`` only).
     scheduler : str, optional
@@ -79,8 +81,11 @@ def open_executor(kind: str = "process", *, workers: int | None = None, schedule
         n = default_workers() if workers is None else int(workers)
         if n < 1:
             raise ValueError(f"workers: must be >= 1, got {n}")
-        if n == 1:
-            yield None
+        if n == 1:  # in this process, under the workers' numerical configuration (restored on exit)
+            from threadpoolctl import threadpool_limits
+
+            with threadpool_limits(limits=1):
+                yield None
             return
         with ProcessPoolExecutor(max_workers=n, initializer=single_threaded_blas) as pool:
             yield pool
