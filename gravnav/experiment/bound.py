@@ -38,8 +38,9 @@ length in a Gaussian shape (an assumption about the real misfit's shape, labelle
 estimated like the others). In a diagnostic world whose misfit is a Markov process
 along the track (``world.map_error_process = "gmN"``) it is that process's covariance
 (``pcrlb_gaussian_kernel`` says which): the exact bound of the matching ``mpf`` model,
-which shows the filter's own efficiency apart from any model mismatch. Beyond ``MAX_SAMPLES`` matching samples it is not
-computed (None: its memory grows as the square of the samples).
+which shows the filter's own efficiency apart from any model mismatch. Beyond
+``MAX_SAMPLES`` matching samples it is not computed (None: its memory grows as the
+square of the samples).
 
 In both, the misfit estimated from the samples is returned (``misfit``) so a
 simulated world shows how well the estimator recovers its known truth. The white

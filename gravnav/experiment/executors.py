@@ -58,7 +58,8 @@ def open_executor(kind: str = "process", *, workers: int | None = None, schedule
         ``workers`` processes (None = :func:`default_workers`; 1 yields None: run in
         this process, with its BLAS limited to one thread as in a worker until the
         context exits: measured, ``mpf`` on realistic-alaska 5.9 s with OpenBLAS's two
-        threads against 1.6 s with one, on an idle two-core machine). ``dask``: the cluster whose scheduler listens at ``scheduler``.
+        threads against 1.6 s with one, on an idle two-core machine). ``dask``: the
+        cluster whose scheduler listens at ``scheduler``.
     workers : int, optional
         Local worker processes (``process`` only).
     scheduler : str, optional

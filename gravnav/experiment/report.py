@@ -258,7 +258,8 @@ def scenario_notes(name: str, sc: dict, reference: str, paper: dict) -> list[Blo
                + ("the estimated sigma and length in a Gaussian shape" if sc.get("pcrlb_noise") == "estimated"
                   else "the simulated error exactly, the bound of this world"
                   + ("" if sc.get("pcrlb_gaussian_kernel", "gaussian") == "gaussian" else
-                     f", a {sc['pcrlb_gaussian_kernel']} process along the track: mpf's model, so its efficiency"))
+                     f", a {sc['pcrlb_gaussian_kernel']} process along the track: mpf's own model, so the gap to it "
+                     "is the filter's own"))
                + f") {sc['pcrlb_gaussian_rmse_m']:.0f} m" if sc.get("pcrlb_gaussian_rmse_m") else "")
             + (f"; white-map-error bound {sc['pcrlb_white_rmse_m']:.0f} m (optimistic)" if sc.get("pcrlb_white_rmse_m") else "")
             + (f"; 2-D random-walk bound {sc['pcrlb_rw_rmse_m']:.0f} m (diagnostic only, not a bound for this world)"

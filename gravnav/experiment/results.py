@@ -4,8 +4,9 @@
 
     run_id, created, git_revision, preset, description, seeds,
     scenarios: {NAME: {config, pcrlb_rmse_m (first-order misfit), pcrlb_smooth_rmse_m
-                       (second-order), pcrlb_gaussian_rmse_m (the misfit's Gaussian covariance:
-                       the simulated world's own bound; None beyond its sample limit),
+                       (second-order), pcrlb_gaussian_rmse_m (the misfit's own covariance,
+                       Gaussian or the world's gmN process: the simulated world's own bound;
+                       None beyond its sample limit),
                        pcrlb_white_rmse_m, pcrlb_rw_rmse_m,
                        pcrlb_noise ("truth" | "estimated"), pcrlb_gaussian_kernel ("gaussian", or the
                        "gmN" of a world whose misfit is that process along the track),

@@ -194,9 +194,9 @@ class MpfConfig(MatcherConfig):
         Re-initialize when ``SS_INS / SS_fix`` falls below it (module docstring); None = off.
     lost_fit_window : int
         Samples of that test [-].
-    map_error_model : {"gm1", "gm2", "gm3"}
+    map_error_model : {"gm1", ..., "gm6"}
         The map error along track: first-order Gauss-Markov (default; what the PCRLB
-        assumes) or second- or third-order, smooth at zero lag (:func:`map_error_blocks`),
+        assumes) or of order 2 to 6, smooth at zero lag (:func:`map_error_blocks`),
         all with the belief's sigma and 1/e length. A band-limited misfit (a satellite
         model's omitted short wavelengths, a Gaussian-correlated simulated error)
         barely changes over one interval; the first-order model lets it wander
