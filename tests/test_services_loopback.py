@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from messages import keys
 from messages.codec import decode, encode
@@ -96,6 +97,18 @@ def test_zenoh_config_is_loopback_and_quiet_by_default():
         zenoh_config("broker")
     with pytest.raises(ValueError, match="connect"):
         zenoh_config("peer", connect=["127.0.0.1:7447"])
+
+
+def test_a_router_without_scouting_opens_without_waiting_for_it():
+    """Multicast off, a router has nothing to scout for: it must not wait zenoh's scouting delay to open."""
+    assert zenoh_config("router", listen=["tcp/127.0.0.1:0"]).get_json("scouting/delay") == "0"
+    assert zenoh_config("router", listen=["tcp/127.0.0.1:0"], multicast=True).get_json("scouting/delay") != "0"
+    assert zenoh_config("peer").get_json("scouting/delay") != "0"  # peers are left as zenoh has them
+    session = zenoh.open(zenoh_config("router", listen=["tcp/127.0.0.1:0"]))
+    try:
+        assert session.info.zid() is not None  # it opens and works
+    finally:
+        session.close()
 
 
 def test_zenoh_args_match_the_examples_block(tmp_path):

@@ -73,7 +73,8 @@ def zenoh_config(
     config_file : path, optional
         json5 zenoh configuration file.
     multicast : bool
-        Enable multicast scouting (off by default).
+        Enable multicast scouting (off by default). Off, a router does not wait for
+        scouting when it opens (``scouting/delay`` 0).
     lease_s : float, optional
         The lease this session announces [s] (``transport/link/tx/lease``); default zenoh's (10 s).
     """
@@ -93,6 +94,11 @@ def zenoh_config(
     elif config_file is None and mode in DEFAULT_LISTEN:
         conf.insert_json5("listen/endpoints", json.dumps([DEFAULT_LISTEN[mode]]))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
+    if mode == "router" and not multicast:
+        # nothing to scout for: without this a router's open waits zenoh's scouting delay
+        # (500 ms: measured 501-502 ms against 1-2 ms) before the router reports ready (the bench
+        # starts its other services once the router's port listens, so its wall time is unchanged)
+        conf.insert_json5("scouting/delay", "0")
     if lease_s is not None:
         if not (lease_s > 0 and lease_s < 86_400):
             raise ValueError(f"lease must be > 0 s (and under a day), got {lease_s!r}")
