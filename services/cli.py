@@ -161,8 +161,7 @@ def bound_text(sc: dict) -> str:
     if not (sc.get("pcrlb_smooth_rmse_m") and sc.get("pcrlb_gaussian_rmse_m")):
         return f", full-state PCRLB {bound:.0f} m" + (" (noise model estimated from the data)" if estimated else "")
     return (f", full-state PCRLB {bound:.0f} m (first-order misfit), {sc['pcrlb_smooth_rmse_m']:.0f} m (second-order), "
-            f"{sc['pcrlb_gaussian_rmse_m']:.0f} m ("
-            + ("Gaussian misfit; noise model estimated from the data)" if estimated else exact_bound_label(sc) + ")"))
+            f"{sc['pcrlb_gaussian_rmse_m']:.0f} m ({exact_bound_label(sc)})")
 
 
 def print_table(results: dict) -> None:

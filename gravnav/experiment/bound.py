@@ -94,7 +94,7 @@ def noise_model(world, misfit: MisfitModel | None) -> dict:
     n_avg = max(1, int(round(cfg.sampling.match_interval_s * cfg.sampling.sample_rate_hz)))
     datum = cfg.world.datum_offset_mgal
     return {"source": "truth", "sigma_map": cfg.world.map_error_sigma_mgal, "corr_m": cfg.world.map_error_correlation_m,
-            "corr_1e_m": cfg.world.map_error_correlation_m * np.sqrt(2.0),  # the Gaussian correlation's 1/e point
+            "corr_1e_m": cfg.world.map_error_one_over_e_m,  # the Gaussian correlation's 1/e point
             "sigma_v": cfg.gravimeter.noise_mgal / np.sqrt(n_avg),
             "datum_sigma": max(cfg.belief.datum_sigma_mgal, abs(datum)) if datum != 0 else None}
 

@@ -136,7 +136,7 @@ def aggregate_rows(per_seed: list[dict], step_ms_all: np.ndarray | None = None) 
 def exact_bound_label(sc: dict) -> str:
     """What the Gaussian ("exact") bound of a results scenario ``sc`` conditions on, for tables and legends."""
     if sc.get("pcrlb_noise") == "estimated":
-        return "Gaussian misfit, estimated"
+        return "Gaussian misfit, noise model estimated from the data"
     kernel = sc.get("pcrlb_gaussian_kernel", "gaussian")
     return "Gaussian misfit, the world's own" if kernel == "gaussian" else f"{kernel} misfit along track, the world's own"
 

@@ -25,6 +25,7 @@ interval and the track's duration; see that module.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -132,6 +133,12 @@ class WorldConfig:
     map_error_correlation_m: float = 5000.0
     datum_offset_mgal: float = 0.0
     map_error_process: str = "field"
+
+    @property
+    def map_error_one_over_e_m(self) -> float:
+        """Where the map error's correlation falls to 1/e [m]: ``sqrt(2) l`` of the Gaussian field (module
+        :mod:`gravnav.maps.synthetic`), and the length of the Markov process that replaces it."""
+        return self.map_error_correlation_m * math.sqrt(2.0)
 
     def __post_init__(self):
         if self.map_error_process not in ("field", *MAP_ERROR_MODELS):

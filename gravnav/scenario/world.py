@@ -241,8 +241,7 @@ def build_world(config: ScenarioConfig, seed: int, *, sensors: bool = True) -> W
     else:
         field = truth.interp(traj.p)
         if along_track:
-            field = field + sample_along_track(w.map_error_process, w.map_error_sigma_mgal,
-                                               w.map_error_correlation_m * np.sqrt(2.0),
+            field = field + sample_along_track(w.map_error_process, w.map_error_sigma_mgal, w.map_error_one_over_e_m,
                                                along_track_distance(traj.p), np.random.default_rng(ss_map))
         z = config.gravimeter.measure(field, traj.t, np.random.default_rng(ss_grav))
     return World(config=config, seed=int(seed), maps=maps, truth=truth, trajectory=traj, ins=ins, z=z, track=track)
