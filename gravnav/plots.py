@@ -510,35 +510,98 @@ def plot_monte_carlo(out_dir: Path, results: dict, scenario: str) -> Path | None
     return _save(fig, figure_path(out_dir, "montecarlo", scenario))
 
 
-def plot_run(out_dir: Path, results: dict) -> list[Path]:
+#: Figure kinds :func:`plot_run` hands to its ``executor`` (drawn there while this process draws the others):
+#: the suitability figure (its search band and contours: 0.49 s on the bench machine) against the tracks
+#: and error figures here (0.39 + 0.38 s).
+EXECUTOR_KINDS = ("suitability",)
+
+
+def warm_up(map_config=None) -> None:
+    """Import matplotlib (Agg) and build ``map_config``'s reference maps into this process's cache.
+
+    What a process that will draw a run's figures does while the run is still going
+    (the initializer of :func:`plot_run`'s executor, the evaluator after it is ready):
+    the figures then cost only their drawing. ``map_config`` is a
+    :class:`~gravnav.scenario.config.MapConfig` (None: matplotlib only); a map that
+    cannot be built is left to the figures, which say so.
+    """
+    _plt()
+    if map_config is not None:
+        from gravnav.scenario.world import reference_maps
+
+        try:
+            reference_maps(map_config)
+        except (OSError, ValueError) as exc:
+            _log.debug("warm-up: no reference map: %s", exc)
+
+
+def draw_figure(out_dir: Path, results: dict, scenario: str, kind: str, *, tracks=None, maps=None) -> Path | None:
+    """Draw one figure ``kind`` (one of :data:`FIGURE_KINDS`) of ``scenario``; None when it does not apply or fails.
+
+    ``tracks`` and ``maps`` default to the stored tracks and the rebuilt reference
+    map. A figure that fails is logged and skipped: a picture never costs a run its
+    results.
+    """
+    out_dir = Path(out_dir)
+    if kind in ("tracks", "error", "suitability"):
+        tracks = tracks if tracks is not None else load_tracks(out_dir, scenario, results["seeds"])
+        if kind != "error" and maps is None and tracks:
+            maps = scenario_maps(results, scenario)
+    makers = {
+        "tracks": lambda: plot_tracks(out_dir, results, scenario, tracks=tracks, maps=maps),
+        "error": lambda: plot_errors(out_dir, results, scenario, tracks=tracks),
+        "suitability": lambda: plot_suitability(out_dir, results, scenario, tracks=tracks, maps=maps),
+        "ablation": lambda: plot_ablation(out_dir, results, scenario),
+        "montecarlo": lambda: plot_monte_carlo(out_dir, results, scenario),
+    }
+    try:
+        return makers[kind]()
+    except Exception as exc:  # a picture must never cost a run its results
+        _log.warning("figure %s of %s failed: %s", kind, scenario, exc)
+        _log.debug("figure %s of %s failed", kind, scenario, exc_info=True)
+        _plt().close("all")
+        return None
+
+
+def plot_run(out_dir: Path, results: dict, *, executor=None, timeout_s: float = 120.0) -> list[Path]:
     """Write every figure that applies to the run folder ``out_dir`` (see the module docstring).
 
     A figure that fails is logged and skipped, so a run's results never depend on
-    its pictures. Returns the paths written, in report order.
+    its pictures. With an ``executor`` (a ``concurrent.futures`` process pool, e.g.
+    one whose initializer is :func:`warm_up`), the :data:`EXECUTOR_KINDS` are drawn
+    there while this process draws the others: the same files, in about half the
+    time on two cores. A figure the executor cannot give within ``timeout_s`` [s]
+    (its process died, or hangs) is drawn here. Returns the paths written, in report order.
     """
     out_dir = Path(out_dir)
-    written: list[Path] = []
+    jobs = [(name, kind) for name in results["scenarios"] for kind in FIGURE_KINDS]
+    futures = {}
+    if executor is not None:
+        for name, kind in jobs:
+            if kind in EXECUTOR_KINDS:
+                try:
+                    futures[name, kind] = executor.submit(draw_figure, out_dir, results, name, kind)
+                except RuntimeError as exc:  # shut down, or its process is gone
+                    _log.warning("figure process unavailable (%s): drawing here", exc)
+                    break
+    drawn: dict[tuple[str, str], Path | None] = {}
     for name in results["scenarios"]:
         tracks = load_tracks(out_dir, name, results["seeds"])
-        maps = scenario_maps(results, name) if tracks else None
-        makers = (
-            lambda: plot_tracks(out_dir, results, name, tracks=tracks, maps=maps),
-            lambda: plot_errors(out_dir, results, name, tracks=tracks),
-            lambda: plot_suitability(out_dir, results, name, tracks=tracks, maps=maps),
-            lambda: plot_ablation(out_dir, results, name),
-            lambda: plot_monte_carlo(out_dir, results, name),
-        )
-        for kind, make in zip(FIGURE_KINDS, makers):
-            try:
-                path = make()
-            except Exception as exc:  # a picture must never cost a run its results
-                _log.warning("figure %s of %s failed: %s", kind, name, exc)
-                _log.debug("figure %s of %s failed", kind, name, exc_info=True)
-                _plt().close("all")
+        maps = None
+        for kind in FIGURE_KINDS:
+            if (name, kind) in futures:
                 continue
-            if path is not None:
-                written.append(path)
-    return written
+            if maps is None and tracks and kind in ("tracks", "suitability"):
+                maps = scenario_maps(results, name)
+            drawn[name, kind] = draw_figure(out_dir, results, name, kind, tracks=tracks, maps=maps)
+    for job, future in futures.items():
+        try:
+            drawn[job] = future.result(timeout=timeout_s)
+        except Exception as exc:  # the figure process died or timed out: draw it here
+            _log.warning("figure %s of %s not drawn by the figure process (%r): drawing here", job[1], job[0], exc)
+            future.cancel()
+            drawn[job] = draw_figure(out_dir, results, *job)
+    return [drawn[job] for job in jobs if drawn.get(job) is not None]
 
 
 # ------------------------------------------------------------------ scenario preview

@@ -38,7 +38,6 @@ from messages import keys
 from messages.types import Control, Metrics, ServiceStatus
 from services.bench_plan import CORE_SERVICES, BenchError, BenchPlan
 from services.files.segments import session_segments
-from services.runtime.liveliness import alive_services
 from services.runtime.logs import log_event
 from services.runtime.presence import Presence, follow
 from services.runtime.resume import HOLD_SERVICES, RESENT
@@ -50,6 +49,12 @@ from services.runtime.zenoh_config import zenoh_config
 _log = logging.getLogger("gravnav.services.launcher")
 #: Refused (forged) statuses kept for results.json; beyond, they are only logged.
 MAX_REFUSED_KEPT = 100
+
+
+#: How long a child waits for the router to listen when its session opens [s]: the children start beside
+#: the router (measured: the router listens 0.3-0.5 s after its start, a child opens its session 0.5-1 s
+#: after its own).
+CONNECT_WAIT_S = 30.0
 
 
 class Bench:
@@ -115,8 +120,9 @@ class Bench:
         return [sys.executable, "-m", module, *args, "--log-level", self.plan.log_level]
 
     def zenoh_args(self) -> list[str]:
+        """The zenoh block of a child's command line: a client of the router, waiting for it to listen."""
         lease = ["--lease", str(self.plan.lease_s)] if self.plan.lease_s is not None else []
-        return ["--mode", "client", "--connect", self.endpoint, *lease]
+        return ["--mode", "client", "--connect", self.endpoint, "--connect-wait", str(CONNECT_WAIT_S), *lease]
 
     def check_children(self, *, during: str) -> None:
         """Raise :class:`BenchError` if a child exited with an error."""
@@ -127,15 +133,16 @@ class Bench:
                                  f"({c.log_path}):\n{c.tail()}")
 
     def start(self) -> None:
+        """Start the router and, beside it, every service (each waits for the router to listen:
+        ``--connect-wait``); the external matchers, whose command lines are the user's, once it listens."""
         p = self.plan
+        router_port = None
         if self.endpoint is None:
             self.endpoint = p.router_listen or f"tcp/127.0.0.1:{free_loopback_port()}"
             host, _, port = self.endpoint.split("/", 1)[1].rpartition(":")
+            router_port = (host, int(port))
             lease = ["--lease", str(p.lease_s)] if p.lease_s is not None else []
             self.spawn("router", "router", self._module("services.router", ["--listen", self.endpoint, *lease]))
-            if not wait_tcp(host, int(port), 15.0):
-                self.check_children(during="starting the router")
-                raise BenchError(f"the router did not listen on {self.endpoint} within 15 s")
         z = self.zenoh_args()
         run = ["--run", p.run_id]
         self.spawn("map", "map", self._module("services.map", [*p.map_args, *z]))
@@ -150,22 +157,30 @@ class Bench:
         ckpt = ["--checkpoint-dir", str(p.out / "checkpoints")] if p.checkpoints else []
         for label in p.labels:
             self.spawn(f"matcher-{label}", "matcher", self._module("services.matcher", [*run, "--matcher", label, *ckpt, *z]))
+        if router_port is not None and not wait_tcp(*router_port, 15.0):
+            self.check_children(during="starting the router")
+            raise BenchError(f"the router did not listen on {self.endpoint} within 15 s")
         for label, template in p.external.items():
             cmd = template.format(connect=self.endpoint, run=p.run_id, label=label, python=sys.executable)
             self.spawn(f"matcher-{label}", "matcher", ["/bin/sh", "-c", cmd])
 
     def wait_ready(self, rt: ServiceRuntime, timeout_s: float) -> float:
-        """Wait for a liveliness token of every service of the roster; return the time it took [s]."""
+        """Wait for a liveliness token of every service of the roster; return the time it took [s].
+
+        The tokens come to :attr:`presence` (the launcher's liveliness subscriber), so the
+        last service is seen within a few milliseconds of its announcement (a liveliness
+        query per poll took up to its 1-s timeout each: measured 1.0 s between the last
+        announcement and ``start``).
+        """
         t0 = time.monotonic()
         while True:
             self.check_children(during="starting")
-            alive = alive_services(rt.session, timeout_s=1.0)
-            missing = [service for service in self.roster if service not in alive]
+            missing = [service for service in self.roster if not self.presence.live_instances(service)]
             if not missing:
                 return time.monotonic() - t0
             if time.monotonic() - t0 > timeout_s:
                 raise BenchError(f"not ready after {timeout_s:.0f} s: {', '.join(missing)} (logs in {self.plan.out / 'logs'})")
-            time.sleep(0.1)
+            time.sleep(0.01)
 
     def stop(self, grace_s: float = 10.0, *, voluntary_s: float = 0.0) -> dict[str, int | None]:
         """Stop the children; return their exit codes.

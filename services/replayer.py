@@ -194,11 +194,13 @@ def serve_recording(rt: ServiceRuntime, recording: Recording, args, log: logging
     """Be the source of ``args.run``: the recorded stream, re-stamped, after ``start``; returns the exit code."""
     run, rec = args.run, recording.info
     info = rt.stamper.make(RunInfo, **payload_fields(rec))
+    # unpaced: on credit; paced: the consumers' progress tells a resume point (listening before the run
+    # description is served: no consumer's first report is missed)
+    credits = Credits(rt, run, log=log)
     serve_run_info(rt, run, info)
     pubs = declare_stream_publishers(rt, run)
     status_pub = rt.publisher(keys.status(run, SERVICE))
     listener = ControlListener(rt, run)
-    credits = Credits(rt, run, log=log)  # unpaced: on credit; paced: the consumers' progress tells a resume point
     resume = start_or_resume(rt, listener, credits, autostart=args.autostart, gate=args.realtime == 0, log=log)
     if resume is False:
         log_event(log, "stopping", reason="stopped before start")

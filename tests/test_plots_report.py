@@ -272,3 +272,94 @@ def test_the_suitability_figure_takes_many_matchers_with_a_search_radius(run_fol
         sc["matchers"][f"pf[v={i}]"] = copy.deepcopy(sc["matchers"]["pf"])
     path = plot_suitability(tmp_path, res, SCENARIO, tracks=tracks)
     assert path is not None and path.stat().st_size > 20_000
+
+
+def _copy_run(run_folder, dest):
+    out, results, _ = run_folder
+    shutil.copytree(out / "tracks", dest / "tracks")
+    return copy.deepcopy(results)
+
+
+def test_figures_drawn_by_a_figure_process_equal_those_drawn_here(run_folder, tmp_path):
+    import concurrent.futures
+    import multiprocessing
+
+    from gravnav.configio import from_dict
+    from gravnav.plots import EXECUTOR_KINDS, warm_up
+    from gravnav.scenario.config import ScenarioConfig
+
+    here, there = tmp_path / "here", tmp_path / "there"
+    res = _copy_run(run_folder, here)
+    _copy_run(run_folder, there)
+    local = plot_run(here, res)
+    map_config = from_dict(ScenarioConfig, res["scenarios"][SCENARIO]["config"]).map
+    with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        pool.submit(warm_up, map_config).result(timeout=120)
+        shared = plot_run(there, res, executor=pool)
+    assert [p.name for p in shared] == [p.name for p in local]  # the same figures, in report order
+    assert EXECUTOR_KINDS and all(figure_path(there, k, SCENARIO) in shared for k in EXECUTOR_KINDS)
+    for a, b in zip(local, shared):
+        assert a.read_bytes() == b.read_bytes(), a.name  # Agg draws the same pixels in either process
+
+
+class _BrokenPool:
+    """An executor whose every figure fails as a dead worker's would (or that refuses work: shut down)."""
+
+    def __init__(self, refuse: bool = False):
+        self.refuse, self.submitted = refuse, []
+
+    def submit(self, fn, *args, **kw):
+        import concurrent.futures
+        from concurrent.futures.process import BrokenProcessPool
+
+        if self.refuse:
+            raise RuntimeError("cannot schedule new futures after shutdown")
+        self.submitted.append(args[3])
+        future = concurrent.futures.Future()
+        future.set_exception(BrokenProcessPool("the worker died"))
+        return future
+
+
+@pytest.mark.parametrize("refuse", [False, True])
+def test_a_figure_process_that_dies_or_refuses_costs_no_figure(run_folder, tmp_path, refuse, caplog):
+    from gravnav.plots import EXECUTOR_KINDS
+
+    res = _copy_run(run_folder, tmp_path)
+    pool = _BrokenPool(refuse)
+    with caplog.at_level("WARNING", logger="gravnav.plots"):
+        written = plot_run(tmp_path, res, executor=pool)
+    assert [p.name for p in written] == [f"{k}-{SCENARIO}.png" for k in ("tracks", "error", "suitability", "montecarlo")]
+    assert pool.submitted == ([] if refuse else list(EXECUTOR_KINDS))
+    assert ("drawing here" in caplog.text)
+
+
+def test_the_figure_process_warms_up_and_goes_when_closed():
+    import multiprocessing.connection
+
+    from services.runtime.figure_process import FigureProcess
+
+    figures = FigureProcess(None).start()
+    assert figures.executor is not None
+    figures.warm.result(timeout=120)  # matplotlib imported there
+    workers = list(figures.executor._processes.values())
+    assert len(workers) == 1 and workers[0].is_alive()
+    figures.close()
+    assert figures.executor is None
+    assert multiprocessing.connection.wait([workers[0].sentinel], timeout=10)  # it has gone
+    figures.close()  # twice is harmless
+
+
+def test_a_busy_figure_process_is_terminated_when_closed():
+    import multiprocessing.connection
+    import time
+
+    from services.runtime.figure_process import FigureProcess
+
+    with FigureProcess(None) as figures:
+        figures.warm.result(timeout=120)
+        workers = list(figures.executor._processes.values())
+        figures.executor.submit(time.sleep, 60)  # a figure that hangs
+        time.sleep(0.3)
+        t0 = time.monotonic()
+    assert time.monotonic() - t0 < 10.0  # told to go, then terminated after its grace
+    assert multiprocessing.connection.wait([workers[0].sentinel], timeout=10)  # it has gone

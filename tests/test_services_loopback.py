@@ -111,6 +111,45 @@ def test_a_router_without_scouting_opens_without_waiting_for_it():
         session.close()
 
 
+def test_a_client_told_to_wait_opens_once_its_router_listens():
+    """``connect_wait_s``: a client started before its router opens as soon as the router listens, and works;
+    without it a client with no router fails at once (zenoh's default); a bad wait names itself."""
+    from services.runtime.supervision import free_loopback_port
+
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    conf = zenoh_config("client", connect=[endpoint], connect_wait_s=5.0)
+    assert conf.get_json("connect/timeout_ms") == "5000"
+    assert '"period_init_ms":20' in conf.get_json("connect/retry").replace(" ", "")
+    with pytest.raises(ValueError, match="connect wait"):
+        zenoh_config("client", connect=[endpoint], connect_wait_s=-1.0)
+    t0 = time.monotonic()
+    with pytest.raises(Exception):  # nobody listens and nobody waits
+        zenoh.open(zenoh_config("client", connect=[endpoint])).close()
+    assert time.monotonic() - t0 < 3.0
+    router: list = []
+    starter = threading.Timer(0.6, lambda: router.append(zenoh.open(zenoh_config("router", listen=[endpoint]))))
+    starter.start()
+    t0 = time.monotonic()
+    client = zenoh.open(conf)
+    opened_s = time.monotonic() - t0
+    starter.join()
+    try:
+        got = threading.Event()
+        sub = client.declare_subscriber("gravnav/test/wait", lambda sample: got.set())
+        deadline = time.monotonic() + 5.0
+        while not got.is_set() and time.monotonic() < deadline:
+            router[0].put("gravnav/test/wait", b"x")
+            got.wait(0.05)
+        sub.undeclare()
+        assert got.is_set()  # connected through the router that came later
+        assert 0.5 <= opened_s < 4.0, opened_s  # it waited for the router, not for its whole wait
+    finally:
+        client.close()
+        router[0].close()
+    args = add_zenoh_args(argparse.ArgumentParser()).parse_args(["--connect-wait", "2.5"])
+    assert args.connect_wait == 2.5
+
+
 def test_zenoh_args_match_the_examples_block(tmp_path):
     parser = add_zenoh_args(argparse.ArgumentParser())
     args = parser.parse_args([])

@@ -482,12 +482,16 @@ def write_report(out_dir: Path, results: dict, images: list[Path] | None = None)
     return md
 
 
-def write_run_report(out_dir: Path, results: dict) -> list[Path]:
-    """Draw the figures (when matplotlib is installed) and write both reports; returns every file written."""
+def write_run_report(out_dir: Path, results: dict, *, executor=None) -> list[Path]:
+    """Draw the figures (when matplotlib is installed) and write both reports; returns every file written.
+
+    ``executor``: a process pool that draws the map figures beside this process
+    (:func:`gravnav.plots.plot_run`).
+    """
     try:
         from gravnav.plots import plot_run
 
-        images = plot_run(out_dir, results)
+        images = plot_run(out_dir, results, executor=executor)
     except ImportError:  # matplotlib is the optional ``plot`` extra
         images = []
     md = write_report(out_dir, results, images)

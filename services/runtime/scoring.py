@@ -89,7 +89,7 @@ def outages(fixes: list[Fix], t_samples) -> list[dict]:
 
 
 def write_run(out: Path, info: RunInfo, world, samples, fixes: dict[str, list[Fix]], names: dict[str, str],
-              truth: dict[int, np.ndarray], bus: dict) -> dict:
+              truth: dict[int, np.ndarray], bus: dict, *, figure_executor=None) -> dict:
     """Score every matcher, write results.json, tracks, report and plots into ``out``; return the results.
 
     Parameters
@@ -102,6 +102,8 @@ def write_run(out: Path, info: RunInfo, world, samples, fixes: dict[str, list[Fi
         ``t_ns`` -> true position [m] at the run's matching samples.
     bus : dict
         The ``bus`` section (``bus["matchers"][label]`` has ``message_gaps`` and ``fixes_received``).
+    figure_executor : concurrent.futures.Executor, optional
+        Draws the map figures beside this process (``services.runtime.figure_process``).
     """
     from gravnav.experiment.plan import Experiment, ExperimentRun
     from gravnav.experiment.results import build_results, write_results
@@ -132,15 +134,15 @@ def write_run(out: Path, info: RunInfo, world, samples, fixes: dict[str, list[Fi
         for seed_row in row.get("per_seed", []):
             seed_row["fixes"] = row["fixes"]
     write_results(out, results, [task])
-    _write_report(out, results)
+    _write_report(out, results, figure_executor)
     return results
 
 
-def _write_report(out: Path, results: dict) -> None:
+def _write_report(out: Path, results: dict, executor=None) -> None:
     """Figures (with matplotlib), report.md, report.html: a report that cannot be drawn never costs the results."""
     from gravnav.experiment.report import write_run_report
 
     try:
-        write_run_report(out, results)
+        write_run_report(out, results, executor=executor)
     except Exception as exc:
         log_event(logging.getLogger("gravnav.services.evaluator"), "report_failed", logging.ERROR, error=repr(exc)[:300])

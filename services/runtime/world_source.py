@@ -138,12 +138,15 @@ def serve_world(rt: ServiceRuntime, run: str, config, seed: int, matchers: list[
     config = resolve_cruise(config)
     pubs = declare_stream_publishers(rt, run)
     info = make_run_info(rt.stamper, config, seed, matchers)
+    # unpaced: on credit; paced: the consumers' progress tells a resume point. Listening before the run
+    # description is served (and the world built): the consumers' first reports, sent once they are ready, are
+    # not missed, so the stream does not wait a heartbeat (0.5 s: measured 0.40-0.46 s) for their next ones
+    credits = Credits(rt, run, log=log)
     serve_run_info(rt, run, info)  # answered at once: map, matchers and evaluator start in parallel
     world = build_world(config, seed)
     log_event(log, "world_built", scenario=config.name, seed=seed, epochs=len(world.ins.t))
     status_pub = rt.publisher(keys.status(run, rt.service))
     listener = ControlListener(rt, run)
-    credits = Credits(rt, run, log=log)  # unpaced: on credit; paced: the consumers' progress tells a resume point
     stream = ahead(world_messages(world))  # formed while the run gets ready
     resume = start_or_resume(rt, listener, credits, autostart=autostart, gate=realtime == 0, log=log)
     if resume is False:

@@ -47,6 +47,10 @@ def add_zenoh_args(parser: argparse.ArgumentParser, *, default_mode: str = "peer
     group.add_argument(
         "--multicast-scouting", dest="multicast_scouting", action="store_true", help="enable zenoh multicast scouting"
     )
+    group.add_argument("--connect-wait", type=float, default=None, metavar="S",
+                       help="wait up to S seconds for the --connect endpoints to answer, retrying every 20-200 ms "
+                            "(default: fail at once when none answers; the bench starts its services beside its "
+                            "router with 30 s)")
     group.add_argument("--lease", type=float, default=None, metavar="S",
                        help="zenoh lease [s]: the others consider this session gone after this long without news "
                             "(default zenoh's 10 s; the bench uses 60 s so a stalled consumer keeps its session)")
@@ -60,6 +64,7 @@ def zenoh_config(
     config_file: str | os.PathLike | None = None,
     multicast: bool = False,
     lease_s: float | None = None,
+    connect_wait_s: float | None = None,
 ) -> zenoh.Config:
     """A zenoh config: ``config_file`` (if any) overridden by the explicit arguments.
 
@@ -77,6 +82,11 @@ def zenoh_config(
         scouting when it opens (``scouting/delay`` 0).
     lease_s : float, optional
         The lease this session announces [s] (``transport/link/tx/lease``); default zenoh's (10 s).
+    connect_wait_s : float, optional
+        Wait this long for the ``connect`` endpoints when the session opens [s], retrying
+        every 20 ms, backing off to 200 ms (``connect/timeout_ms``, ``connect/retry``); default
+        zenoh's (a client fails at once when no endpoint answers). A service started beside
+        its router then opens as soon as the router listens.
     """
     if mode not in MODES:
         raise ValueError(f"mode must be one of {list(MODES)}, got {mode!r}")
@@ -99,6 +109,12 @@ def zenoh_config(
         # (500 ms: measured 501-502 ms against 1-2 ms) before the router reports ready (the bench
         # starts its other services once the router's port listens, so its wall time is unchanged)
         conf.insert_json5("scouting/delay", "0")
+    if connect_wait_s is not None:
+        if not (connect_wait_s > 0 and connect_wait_s < 86_400):
+            raise ValueError(f"connect wait must be > 0 s (and under a day), got {connect_wait_s!r}")
+        conf.insert_json5("connect/timeout_ms", json.dumps(int(round(connect_wait_s * 1000))))
+        conf.insert_json5("connect/retry", json.dumps({"period_init_ms": 20, "period_max_ms": 200,
+                                                       "period_increase_factor": 2}))
     if lease_s is not None:
         if not (lease_s > 0 and lease_s < 86_400):
             raise ValueError(f"lease must be > 0 s (and under a day), got {lease_s!r}")
@@ -109,4 +125,4 @@ def zenoh_config(
 def zenoh_config_from_args(args: argparse.Namespace) -> zenoh.Config:
     """:func:`zenoh_config` from the attributes set by :func:`add_zenoh_args`."""
     return zenoh_config(args.mode, args.connect, args.listen, args.zenoh_config, args.multicast_scouting,
-                        getattr(args, "lease", None))
+                        getattr(args, "lease", None), getattr(args, "connect_wait", None))
