@@ -466,7 +466,7 @@ class ErrorReply(Message):
 
 @dataclass(frozen=True, kw_only=True, eq=False)
 class Metrics(Message):
-    """Live accuracy of one matcher, published by the evaluator after each scored fix.
+    """Live accuracy of one matcher, published by the evaluator for its newest scored fix (at most every 0.1 s per matcher, and for its last fix).
 
     Attributes
     ----------

@@ -69,6 +69,11 @@ from services.runtime.zenoh_config import add_zenoh_args, zenoh_config_from_args
 #: After a restart, wait this long for the recorder to flush what came before the subscribers [s]
 #: (more than the recorder's flush interval, ``services.recorder.DEFAULT_FLUSH_INTERVAL_S``).
 REBUILD_FLUSH_WAIT_S = 2.0
+#: Shortest time between two ``metrics`` messages of one matcher [s]: the live table's refresh. Every fix is
+#: scored at once; a message carries the newest one (its error, the RMSE and count so far), and the last one
+#: always goes out. One message per fix was 3 367 of the 8-h bench's 12 000 messages, each encoded here and
+#: decoded by the router's two subscribers.
+METRICS_EVERY_S = 0.1
 #: What a matcher's ``done`` status reports that goes into ``bus.matchers.<label>``.
 MATCHER_REPORTS = ("epochs_missing", "samples_skipped", "input_stale_events", "input_stale_s", "nonfinite_fixes",
                    "fixes_resent",
@@ -88,16 +93,28 @@ def announced_truth_epochs(detail: dict) -> int:
     return int(detail.get("truth", -1)) + 1
 
 
+#: The truth of epochs older than this many matching samples behind the newest one is kept only at the
+#: samples' and the fixes' times (a fix comes within the source's credit window of its sample: 200 epochs,
+#: a tenth of this at one sample a minute).
+TRUTH_KEPT_SAMPLES = 32
+
+
 class FixBook:
     """Thread-safe store of the truth stream and every matcher's fixes of one run.
 
-    The truth of every epoch is kept (the run's samples, and so their times, come with
-    the stream): 28 800 positions for an 8-h run at 1 Hz.
+    Fixes are scored at the samples' times, so the truth is kept at those (and at every
+    fix's time), plus every epoch of the last :data:`TRUTH_KEPT_SAMPLES` samples (the
+    next sample's time is not known before it comes): the store grows with the
+    samples, not the epochs (a 24-h run at 1 Hz: ~1 500 positions instead of 86 400).
     """
 
     def __init__(self):
         self.lock = threading.Lock()
         self.truth: dict[int, np.ndarray] = {}
+        self.sample_times: set[int] = set()  # t_ns of every matching sample seen
+        self.fix_times: set[int] = set()  # t_ns of every fix stored
+        self.sample_ends: list[int] = []  # end_t_ns of the newest samples, oldest first
+        self.truth_floor_ns = -1  # epochs at or before this are kept only at sample or fix times
         self.fixes: dict[str, list[Fix]] = {}
         self.received_ns: dict[str, list[int]] = {}
         self.pending: dict[str, list[Fix]] = {}
@@ -108,10 +125,25 @@ class FixBook:
         self.eos: Control | None = None
         self.statuses: dict[str, ServiceStatus] = {}
 
+    def add_sample_time(self, t_ns: int, end_t_ns: int) -> None:
+        """A matching sample of time ``t_ns``, completed at ``end_t_ns`` [ns]: keep its truth, forget older epochs'."""
+        with self.lock:
+            self.sample_times.add(int(t_ns))
+            if self.sample_ends and end_t_ns <= self.sample_ends[-1]:
+                return  # one seen before (or out of order): nothing moves
+            self.sample_ends.append(int(end_t_ns))
+            if len(self.sample_ends) <= TRUTH_KEPT_SAMPLES:
+                return
+            self.truth_floor_ns = self.sample_ends.pop(0)
+            keep = self.sample_times | self.fix_times
+            for t in [t for t in self.truth if t <= self.truth_floor_ns and t not in keep]:
+                del self.truth[t]
+
     def add_truth(self, t_ns: int, position: np.ndarray) -> list[Fix]:
         """Store the true position at ``t_ns``; return the pending fixes it lets us score."""
         with self.lock:
-            self.truth[t_ns] = position
+            if t_ns > self.truth_floor_ns or t_ns in self.sample_times or t_ns in self.fix_times:
+                self.truth[t_ns] = position
             if not any(self.pending.values()):
                 return []
             ready = []
@@ -128,6 +160,7 @@ class FixBook:
             if (msg.matcher, msg.k) in self.fix_keys:
                 return False
             self.fix_keys.add((msg.matcher, msg.k))
+            self.fix_times.add(int(msg.t_ns))
             self.fixes.setdefault(msg.matcher, []).append(msg)
             self.received_ns.setdefault(msg.matcher, []).append(time.time_ns())
             if msg.t_ns in self.truth:
@@ -194,6 +227,8 @@ class Evaluation:
         self.status_pub = rt.publisher(keys.status(run, rt.service))
         self.last_fix = self.last_truth = time.monotonic()
         self.to_publish: queue.SimpleQueue = queue.SimpleQueue()
+        self.unsent_metrics: dict[str, dict] = {}  # matcher -> the metrics of its newest scored fix, not yet sent
+        self.metrics_sent_at: dict[str, float] = {}  # matcher -> monotonic time of its last metrics message [s]
         self.token_sub = None
         self.progress = ProgressReporter(rt, run)  # flow control: the truth handled so far
         self.truth_seen = [0, -1]  # truth messages handled, t_ns of the newest one
@@ -223,6 +258,7 @@ class Evaluation:
         with self.book.lock:
             if msg.k not in self.bus_samples:
                 self.bus_samples[int(msg.k)] = library_sample(msg, int(msg.k))
+        self.book.add_sample_time(int(msg.t_ns), int(msg.end_t_ns))
 
     def run_samples(self) -> list:
         """The run's matching samples in order: the source's, all of them; else formed here from the whole world."""
@@ -328,15 +364,21 @@ class Evaluation:
         return True
 
     # -- the main thread
-    def publish_pending(self) -> None:
-        """Publish the metrics of every fix scored since the last call."""
+    def publish_pending(self, final: bool = False) -> None:
+        """Score every fix that arrived since the last call; publish each matcher's metrics of its newest one,
+        at most every :data:`METRICS_EVERY_S` per matcher (``final``: now, whatever is left unsent)."""
         while True:
             try:
                 fix = self.to_publish.get_nowait()
             except queue.Empty:
-                return
+                break
             err, rmse, n = self.book.score(fix)
-            self.metrics_pub.put(self.rt.stamper.make(Metrics, matcher=fix.matcher, k=fix.k, error_m=err, rmse_m=rmse, n=n))
+            self.unsent_metrics[fix.matcher] = dict(matcher=fix.matcher, k=fix.k, error_m=err, rmse_m=rmse, n=n)
+        for matcher in list(self.unsent_metrics):
+            now = time.monotonic()  # each matcher's own: a put before it may have waited
+            if final or now - self.metrics_sent_at.get(matcher, -np.inf) >= METRICS_EVERY_S:
+                self.metrics_pub.put(self.rt.stamper.make(Metrics, **self.unsent_metrics.pop(matcher)))
+                self.metrics_sent_at[matcher] = now
 
     def complete(self) -> bool:
         """The stream has ended, all its truth is handled, and every expected matcher is done and delivered the fixes it announced.
@@ -381,7 +423,7 @@ class Evaluation:
         ``figure_executor`` draws the map figures beside this process
         (:class:`services.runtime.figure_process.FigureProcess`).
         """
-        self.publish_pending()
+        self.publish_pending(final=True)
         self.samples = self.run_samples()
         book = self.book
         bus = bus_section(self.rt, book, self.labels, wall_s, [s.t for s in self.samples], self.presence)

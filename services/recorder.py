@@ -133,6 +133,7 @@ class Recorder:
         self.flushed_epochs = 0
         self.progress_seen = 0  # the consumers' progress messages: seen, not recorded
         self.control_key = keys.control(run)
+        self.progress_prefix = keys.progress_all(run).removesuffix("*/*")  # gravnav/<run>/progress/
         self.flush_interval_s = flush_interval_s
         self.log = log
         self.tracker = SequenceTracker()
@@ -155,11 +156,15 @@ class Recorder:
     def on_payload(self, data: bytes, key: str) -> None:
         """Raw subscriber handler: decode strictly (DecodeError = malformed, counted by the runtime), enqueue."""
         recv_ns = time.time_ns()
+        if key.startswith(self.progress_prefix):  # flow-control chatter of the consumers, not part of the session:
+            with self._lock:                      # counted, never decoded (3 842 of the 8-h bench's messages)
+                self.progress_seen += 1
+            return
         msg = decode(data)
         with self._lock:
             if not self._accepting:
                 return
-            if msg.KIND == "progress":  # flow-control chatter of the consumers, not part of the session
+            if msg.KIND == "progress":  # one on another key: not part of the session either
                 self.progress_seen += 1
                 return
             self.tracker.track(msg)

@@ -82,6 +82,27 @@ def test_bench_counts_messages_without_gaps(bench_run):
         assert 0.0 < m["latency_ms_median"] <= m["latency_ms_p99"]
 
 
+def test_the_live_metrics_come_at_most_every_tenth_of_a_second_and_end_with_each_last_fix(bench_run):
+    """``metrics``: per matcher the newest scored fix, at most every ``METRICS_EVERY_S``, and always the last one
+    (its count is every fix)."""
+    from messages.types import Metrics
+    from services.evaluator import METRICS_EVERY_S
+
+    out, _, results = bench_run
+    by_matcher: dict[str, list[Metrics]] = {}
+    for rec in iter_session(out / "session.mcap", kinds=["metrics"]):
+        msg = decode(rec.payload)
+        by_matcher.setdefault(msg.matcher, []).append(msg)
+    assert set(by_matcher) == set(results["matchers"])
+    for label, msgs in by_matcher.items():
+        msgs.sort(key=lambda m: m.seq)
+        assert [m.n for m in msgs] == sorted(m.n for m in msgs) and len({m.n for m in msgs}) == len(msgs), label
+        assert msgs[-1].n == results["matchers"][label]["fixes"] == 91, label  # the last always goes out
+        gaps_s = np.diff([m.stamp_ns for m in msgs[:-1]]) / 1e9  # the last one is sent at once
+        assert (gaps_s >= METRICS_EVERY_S * 0.95).all(), (label, gaps_s.min())  # stamps: the wall clock
+        assert len(msgs) < 91, label  # coalesced: fewer messages than fixes
+
+
 def test_mcap_info_counts_the_epochs_of_the_batches(bench_run):
     out, _, results = bench_run
     from services.files.mcap_tools import info_text

@@ -84,3 +84,39 @@ def test_a_missing_sample_makes_it_form_them_from_the_whole_world(world, caplog)
     assert "samples_formed_here" in caplog.text
     assert [s.k for s in got] == [s.k for s in offline] and ev.world.ins is not None
     np.testing.assert_array_equal(np.array([s.p_ins for s in got]), np.array([s.p_ins for s in offline]))
+
+
+def test_the_fix_book_keeps_the_truth_at_the_samples_not_at_every_epoch():
+    """The evaluator's truth grows with the samples: every epoch of the last TRUTH_KEPT_SAMPLES samples, and
+    the truth at every sample's and fix's time, whatever order the truth and the samples come in."""
+    import numpy as np
+
+    from messages.types import Fix
+    from services.evaluator import TRUTH_KEPT_SAMPLES, FixBook
+
+    book = FixBook()
+    ns = 1_000_000_000
+    n_samples, per = 200, 60
+    tags = []
+    for k in range(n_samples):
+        epochs = [(k * per + i) * ns for i in range(1, per + 1)]
+        tag, end = epochs[per // 2], epochs[-1]
+        tags.append(tag)
+        if k % 2:  # the sample may come before the truth of its epochs (two subscriber threads)
+            book.add_sample_time(tag, end)
+        for t in epochs:
+            book.add_truth(t, np.array([t / ns, 0.0]))
+        if not k % 2:
+            book.add_sample_time(tag, end)
+    assert all(t in book.truth for t in tags)  # every sample's truth, old or new
+    assert len(book.truth) <= n_samples + (TRUTH_KEPT_SAMPLES + 1) * per  # not the 12 000 epochs
+    oldest_kept = (n_samples - TRUTH_KEPT_SAMPLES) * per * ns
+    assert all(t in book.truth for t in range(oldest_kept + ns, n_samples * per * ns, ns))
+    # a fix at an epoch that is no sample's time keeps its truth; a late epoch of old samples is not stored
+    fix = Fix(run_id="r", publisher="matcher-x-1", seq=0, stamp_ns=0, matcher="x", k=3, t_ns=5 * ns,
+              position=np.zeros(2), covariance=None, matched=True, compute_ms=0.1, diagnostics={})
+    book.add_fix(fix)
+    book.add_truth(5 * ns, np.array([5.0, 0.0]))
+    book.add_truth(7 * ns, np.array([7.0, 0.0]))
+    assert 5 * ns in book.truth and 7 * ns not in book.truth
+    assert book.score(fix)[0] == 5.0
