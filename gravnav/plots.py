@@ -520,7 +520,7 @@ def warm_up(map_config=None) -> None:
     """Import matplotlib (Agg) and build ``map_config``'s reference maps into this process's cache.
 
     What a process that will draw a run's figures does while the run is still going
-    (the initializer of :func:`plot_run`'s executor, the evaluator after it is ready):
+    (the first task of :func:`plot_run`'s executor, the evaluator after it is ready):
     the figures then cost only their drawing. ``map_config`` is a
     :class:`~gravnav.scenario.config.MapConfig` (None: matplotlib only); a map that
     cannot be built is left to the figures, which say so.
@@ -568,9 +568,8 @@ def plot_run(out_dir: Path, results: dict, *, executor=None, timeout_s: float = 
 
     A figure that fails is logged and skipped, so a run's results never depend on
     its pictures. With an ``executor`` (a ``concurrent.futures`` process pool, e.g.
-    one whose initializer is :func:`warm_up`), the :data:`EXECUTOR_KINDS` are drawn
-    there while this process draws the others: the same files, in about half the
-    time on two cores. A figure the executor cannot give within ``timeout_s`` [s]
+    one given :func:`warm_up` as its first task), the :data:`EXECUTOR_KINDS` are drawn
+    there while this process draws the others: the same files, sooner on two cores. A figure the executor cannot give within ``timeout_s`` [s]
     (its process died, or hangs) is drawn here. Returns the paths written, in report order.
     """
     out_dir = Path(out_dir)

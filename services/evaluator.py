@@ -42,6 +42,7 @@ Command line::
 from __future__ import annotations
 
 import argparse
+import collections
 import contextlib
 import functools
 import logging
@@ -113,8 +114,9 @@ class FixBook:
         self.truth: dict[int, np.ndarray] = {}
         self.sample_times: set[int] = set()  # t_ns of every matching sample seen
         self.fix_times: set[int] = set()  # t_ns of every fix stored
-        self.sample_ends: list[int] = []  # end_t_ns of the newest samples, oldest first
+        self.sample_ends: collections.deque[int] = collections.deque()  # end_t_ns of the newest samples, oldest first
         self.truth_floor_ns = -1  # epochs at or before this are kept only at sample or fix times
+        self.recent: collections.deque[int] = collections.deque()  # times stored above the floor, in arrival order
         self.fixes: dict[str, list[Fix]] = {}
         self.received_ns: dict[str, list[int]] = {}
         self.pending: dict[str, list[Fix]] = {}
@@ -134,15 +136,19 @@ class FixBook:
             self.sample_ends.append(int(end_t_ns))
             if len(self.sample_ends) <= TRUTH_KEPT_SAMPLES:
                 return
-            self.truth_floor_ns = self.sample_ends.pop(0)
-            keep = self.sample_times | self.fix_times
-            for t in [t for t in self.truth if t <= self.truth_floor_ns and t not in keep]:
-                del self.truth[t]
+            self.truth_floor_ns = self.sample_ends.popleft()
+            while self.recent and self.recent[0] <= self.truth_floor_ns:  # one behind a later time goes with it
+                t = self.recent.popleft()
+                if t not in self.sample_times and t not in self.fix_times:
+                    self.truth.pop(t, None)
 
     def add_truth(self, t_ns: int, position: np.ndarray) -> list[Fix]:
         """Store the true position at ``t_ns``; return the pending fixes it lets us score."""
         with self.lock:
-            if t_ns > self.truth_floor_ns or t_ns in self.sample_times or t_ns in self.fix_times:
+            if t_ns > self.truth_floor_ns:
+                self.truth[t_ns] = position
+                self.recent.append(t_ns)
+            elif t_ns in self.sample_times or t_ns in self.fix_times:
                 self.truth[t_ns] = position
             if not any(self.pending.values()):
                 return []
@@ -420,7 +426,7 @@ class Evaluation:
     def write(self, out: Path, wall_s: float, figure_executor=None) -> None:
         """Write the run folder and publish the ``done`` status naming the results file.
 
-        ``figure_executor`` draws the map figures beside this process
+        ``figure_executor`` draws the suitability figure beside this process
         (:class:`services.runtime.figure_process.FigureProcess`).
         """
         self.publish_pending(final=True)
@@ -455,8 +461,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="after end_of_stream, write the results at the latest this long after the last fix [s]")
     p.add_argument("--timeout", type=float, default=60.0, help="wait this long for the run description [s]")
     p.add_argument("--no-figure-process", dest="figure_process", action="store_false", default=True,
-                   help="draw every figure in this process (default: the map figures in a second process, "
-                        "started and warmed up while the run goes)")
+                   help="draw every figure in this process (default: the suitability figure in a second "
+                        "process, started and warmed up while the run goes)")
     p.add_argument("--id", dest="instance", default=None)
     p.add_argument("--log-level", default="INFO")
     add_zenoh_args(p)

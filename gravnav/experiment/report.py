@@ -485,7 +485,7 @@ def write_report(out_dir: Path, results: dict, images: list[Path] | None = None)
 def write_run_report(out_dir: Path, results: dict, *, executor=None) -> list[Path]:
     """Draw the figures (when matplotlib is installed) and write both reports; returns every file written.
 
-    ``executor``: a process pool that draws the map figures beside this process
+    ``executor``: a process pool that draws some of the figures beside this process
     (:func:`gravnav.plots.plot_run`).
     """
     try:

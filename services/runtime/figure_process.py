@@ -1,12 +1,12 @@
-"""A process that draws a run's map figures beside the evaluator.
+"""A process that draws some of a run's figures beside the evaluator.
 
 The evaluator's last act is serial: score, bound, then the figures, on one core
 while the other waits. :class:`FigureProcess` starts one worker process (``spawn``:
 a fresh interpreter, nothing of the evaluator's zenoh session inherited) as soon
 as the evaluator is ready, and warms it up while the run goes
 (:func:`gravnav.plots.warm_up`: matplotlib and the run's reference maps). At the
-end :func:`gravnav.plots.plot_run` hands it the two map figures and draws the
-others in the evaluator meanwhile; a worker that died or hangs costs nothing but
+end :func:`gravnav.plots.plot_run` hands it the suitability figure
+(:data:`gravnav.plots.EXECUTOR_KINDS`) and draws the others in the evaluator meanwhile; a worker that died or hangs costs nothing but
 time (its figures are drawn in the evaluator). Measured on the 2-core bench
 machine: the figures at the end 0.8-1.0 s -> 0.45 s of the evaluator's wall time; the
 worker's own 0.8-0.9 s of CPU fall where the source is still building its world.

@@ -103,7 +103,8 @@ def write_run(out: Path, info: RunInfo, world, samples, fixes: dict[str, list[Fi
     bus : dict
         The ``bus`` section (``bus["matchers"][label]`` has ``message_gaps`` and ``fixes_received``).
     figure_executor : concurrent.futures.Executor, optional
-        Draws the map figures beside this process (``services.runtime.figure_process``).
+        Draws some of the figures beside this process (``gravnav.plots.EXECUTOR_KINDS``;
+        ``services.runtime.figure_process``).
     """
     from gravnav.experiment.plan import Experiment, ExperimentRun
     from gravnav.experiment.results import build_results, write_results

@@ -106,8 +106,7 @@ def zenoh_config(
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
     if mode == "router" and not multicast:
         # nothing to scout for: without this a router's open waits zenoh's scouting delay
-        # (500 ms: measured 501-502 ms against 1-2 ms) before the router reports ready (the bench
-        # starts its other services once the router's port listens, so its wall time is unchanged)
+        # (500 ms: measured 501-502 ms against 1-2 ms) before the router reports ready
         conf.insert_json5("scouting/delay", "0")
     if connect_wait_s is not None:
         if not (connect_wait_s > 0 and connect_wait_s < 86_400):
