@@ -185,15 +185,22 @@ class Bench:
     def stop(self, grace_s: float = 10.0, *, voluntary_s: float = 0.0) -> dict[str, int | None]:
         """Stop the children; return their exit codes.
 
-        Waits up to ``voluntary_s`` [s] for the services to exit on their own (after
-        ``shutdown``), then sends SIGTERM to every child still running (the router
-        last) and SIGKILL after ``grace_s`` [s].
+        Waits up to ``voluntary_s`` [s] for the matchers, the evaluator and the recorder
+        to exit on their own (after ``shutdown``: the recorder drains the bus, the
+        others have delivered everything), sending SIGTERM meanwhile to the map service
+        (which serves on after a run; nothing of it is left to record), then sends SIGTERM
+        to every child still running (the router last) and SIGKILL after ``grace_s`` [s].
         """
         others = [c for c in self.children if c.service != "router"]
         routers = [c for c in self.children if c.service == "router"]
+        voluntary = [c for c in others if c.service in ("matcher", "evaluator", "recorder")]
+        if voluntary_s > 0:  # the map service serves on after a run's shutdown: stopped beside the voluntary ends
+            for c in others:
+                if c.service == "map" and c.proc and c.proc.poll() is None:
+                    c.proc.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + voluntary_s
-        for c in others:
-            if c.proc and c.service in ("matcher", "evaluator", "recorder"):
+        for c in voluntary:
+            if c.proc:
                 try:
                     c.proc.wait(max(0.0, deadline - time.monotonic()))
                 except subprocess.TimeoutExpired:

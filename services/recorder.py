@@ -39,8 +39,9 @@ ahead of every message that arrives after that point; a message whose position i
 not finite is counted in ``foxglove_skipped``.
 
 The liveliness token is declared once the subscriber is. The recorder stops on
-SIGTERM / SIGINT, or ``--grace`` seconds after a ``shutdown`` control on
-``gravnav/<run>/control`` (to let in-flight messages land); it then closes the
+SIGTERM / SIGINT, or after a ``shutdown`` control on ``gravnav/<run>/control``
+once nothing has arrived for :data:`QUIET_S` (at most ``--grace`` seconds: in-flight
+messages land); it then closes the
 file (indexed, with summary), publishes a final ``ServiceStatus`` (state "done")
 on ``gravnav/<run>/status/recorder`` with the counts per kind and the gaps in its
 detail, logs a summary line and exits 0 (1 when the file could not be written, or
@@ -80,8 +81,12 @@ from services.runtime.service import ServiceRuntime
 from services.runtime.zenoh_config import add_zenoh_args, zenoh_config_from_args
 
 SERVICE = "recorder"
-#: Default drain time after a ``shutdown`` control [s].
+#: Default longest drain time after a ``shutdown`` control [s].
 DEFAULT_GRACE_S = 0.5
+#: The drain after ``shutdown`` ends early once no payload has arrived for this long [s]: on loopback what was
+#: published before the shutdown lands within milliseconds (in the bench nothing is recorded after it; the fixed
+#: 0.5 s were 3-4 % of the unpaced bench's wall time).
+QUIET_S = 0.1
 #: Default bound of the callback-to-writer queue [messages]: about 20 s of the unpaced bench (~2 500 messages/s,
 #: ~1 kB each held), so a disk that stalls for seconds (writeback after heavy IO) is absorbed here instead of
 #: blocking zenoh's reader, the router and, after zenoh's 5-s BLOCK wait, closing a link.
@@ -139,6 +144,7 @@ class Recorder:
         self.tracker = SequenceTracker()
         self.counts: dict[str, int] = {}  # written, per kind
         self.shutdown_seen = threading.Event()
+        self.last_payload_at = time.monotonic()  # when the last payload arrived (the drain after shutdown)
         self.write_error: str | None = None
         self._lock = threading.Lock()
         self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
@@ -156,6 +162,7 @@ class Recorder:
     def on_payload(self, data: bytes, key: str) -> None:
         """Raw subscriber handler: decode strictly (DecodeError = malformed, counted by the runtime), enqueue."""
         recv_ns = time.time_ns()
+        self.last_payload_at = time.monotonic()
         if key.startswith(self.progress_prefix):  # flow-control chatter of the consumers, not part of the session:
             with self._lock:                      # counted, never decoded (3 842 of the 8-h bench's messages)
                 self.progress_seen += 1
@@ -312,7 +319,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", required=True, type=Path,
                         help="output MCAP file (overwritten; one holding this run's session goes on in a next segment)")
     parser.add_argument("--id", dest="instance", default=None, help="instance id (default recorder-<pid>-<hex>)")
-    parser.add_argument("--grace", type=float, default=DEFAULT_GRACE_S, help=f"drain time after shutdown [s] (default {DEFAULT_GRACE_S})")
+    parser.add_argument("--grace", type=float, default=DEFAULT_GRACE_S, help=f"longest drain time after shutdown; it ends once nothing has arrived for {QUIET_S:g} s [s] "
+                        f"(default {DEFAULT_GRACE_S})")
     parser.add_argument("--queue-size", type=int, default=DEFAULT_QUEUE_SIZE, help=f"writer queue bound [messages] (default {DEFAULT_QUEUE_SIZE})")
     parser.add_argument(
         "--flush-interval", type=float, default=DEFAULT_FLUSH_INTERVAL_S, help=f"longest time between file flushes [s] (default {DEFAULT_FLUSH_INTERVAL_S})"
@@ -348,6 +356,19 @@ def _check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> No
         parser.error(f"--out: directory {str(args.out.parent)!r} does not exist")
 
 
+def drain(rt: ServiceRuntime, recorder: Recorder, grace_s: float, quiet_s: float = QUIET_S, *,
+          clock=time.monotonic) -> None:
+    """After ``shutdown``: go on recording until no payload has arrived for ``quiet_s`` [s], at most ``grace_s`` [s]
+    (``clock``: the monotonic clock ``recorder.last_payload_at`` is read on)."""
+    deadline = clock() + grace_s
+    while not rt.stop_requested.is_set():
+        now = clock()
+        until = min(deadline, recorder.last_payload_at + quiet_s)
+        if now >= until:
+            return
+        rt.wait_stop(until - now)
+
+
 def record(rt: ServiceRuntime, recorder: Recorder, args, log: logging.Logger) -> str:
     """Subscribe, announce and record until a stop request or ``shutdown`` (+ ``--grace``); return why it ended."""
     sub = None
@@ -363,7 +384,7 @@ def record(rt: ServiceRuntime, recorder: Recorder, args, log: logging.Logger) ->
             rt.stop_requested.wait(0.1)
         reason = "signal" if rt.stop_requested.is_set() else "shutdown"
         if reason == "shutdown":
-            rt.wait_stop(args.grace)
+            drain(rt, recorder, args.grace)
         return reason
     finally:  # whatever happens, leave an indexed file
         if sub is not None:

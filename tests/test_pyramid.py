@@ -150,3 +150,57 @@ def test_multiscale_map_validates_its_fields(strong):
         MultiScaleMap(scales=(strong,), suitability=(a,), sigmas_cells=(2.0,))
     with pytest.raises(ValueError, match="suitability"):
         MultiScaleMap(scales=(strong, strong), suitability=(a,), sigmas_cells=(2.0, 0.0))
+
+
+def test_lowpassed_scales_are_cached_beside_the_suitability(strong, tmp_path, monkeypatch):
+    import gravnav.maps.pyramid as pyr
+    from gravnav.maps.pyramid import cached_lowpass_map, lowpass_cache_path
+
+    first = build_pyramid(strong, cache_dir=tmp_path)
+    files = sorted(tmp_path.glob("lowpass-*.npy"))
+    assert files == sorted(lowpass_cache_path(strong, s, tmp_path) for s in (4.0, 2.0))
+    for s, scale in zip((4.0, 2.0), first.scales[:2]):
+        np.testing.assert_array_equal(scale.values, lowpass_map(strong.values, s))  # bit for bit
+
+    def boom(*args, **kwargs):
+        raise AssertionError("low-passed again despite a cache hit")
+
+    monkeypatch.setattr(pyr, "lowpass_map", boom)
+    again = build_pyramid(strong, cache_dir=tmp_path)
+    for a, b in zip(first.scales, again.scales):
+        np.testing.assert_array_equal(a.values, b.values)
+    with pytest.raises(AssertionError, match="again"):  # another sigma, another map: other keys
+        cached_lowpass_map(strong, 3.0, cache_dir=tmp_path)
+    with pytest.raises(AssertionError, match="again"):
+        cached_lowpass_map(strong.with_values(strong.values + 1.0), 4.0, cache_dir=tmp_path)
+    with pytest.raises(AssertionError, match="again"):  # cache=False never reads
+        build_pyramid(strong, cache=False)
+
+
+def test_a_corrupt_lowpass_entry_is_computed_again_and_rewritten(strong, tmp_path):
+    from gravnav.maps.pyramid import cached_lowpass_map, lowpass_cache_path
+
+    a = cached_lowpass_map(strong, 4.0, cache_dir=tmp_path)
+    path = lowpass_cache_path(strong, 4.0, tmp_path)
+    path.write_bytes(b"not a numpy file")
+    np.testing.assert_array_equal(cached_lowpass_map(strong, 4.0, cache_dir=tmp_path), a)
+    np.testing.assert_array_equal(np.load(path), a)
+    np.save(path, a[:-1])  # another shape: not this entry
+    np.testing.assert_array_equal(cached_lowpass_map(strong, 4.0, cache_dir=tmp_path), a)
+
+
+def test_a_process_that_finds_the_pyramid_cached_never_imports_ndimage(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    code = ("import sys; import numpy as np; from gravnav.maps.pyramid import build_pyramid; "
+            "from gravnav.maps.synthetic import strong_field; "
+            "m = strong_field(np.random.default_rng(4), nx=90, ny=80, spacing_m=500.0); "
+            "p = build_pyramid(m); print(p.scales[0].content_hash(), p.suitability[0].content_hash(), "
+            "'scipy.ndimage' in sys.modules)")
+    env = {**os.environ, "GRAVNAV_CACHE": str(tmp_path)}
+    run = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env).stdout.split()
+           for _ in range(2)]
+    assert run[0][:2] == run[1][:2]  # the same pyramid, computed then read
+    assert (run[0][2], run[1][2]) == ("True", "False")

@@ -510,3 +510,34 @@ def test_a_session_in_segments_counts_a_message_recorded_in_both_once(tmp_path):
     assert "6 over" in text.split("messages:")[1].split("\n")[0]
     assert len(list(iter_recorded(tmp_path / "session.mcap"))) == 6  # the replay reads the same six
     assert summarize(tmp_path / "session.mcap")["repeated"] == 0  # one file alone: nothing to compare with
+
+
+class _FakeClock:
+    """A monotonic clock that only moves when the drain waits; payloads 'arrive' at given times."""
+
+    def __init__(self, arrivals=()):
+        self.now, self.arrivals = 100.0, sorted(arrivals)
+        self.stop_requested = threading.Event()
+        self.recorder = SimpleNamespace(last_payload_at=self.now)
+
+    def __call__(self) -> float:
+        return self.now
+
+    def wait_stop(self, timeout_s: float) -> bool:
+        self.now += timeout_s
+        while self.arrivals and self.arrivals[0] <= self.now:
+            self.recorder.last_payload_at = self.arrivals.pop(0)
+        return False
+
+
+@pytest.mark.parametrize(("arrivals", "ends_at"), [
+    ((), 100.1),                              # nothing in flight: quiet after 0.1 s, not the whole grace
+    ((100.05, 100.12, 100.2), 100.3),         # messages still landing: 0.1 s after the last of them
+    ((100.05 + 0.05 * i for i in range(40)), 100.5),  # never quiet: the grace bounds it
+])
+def test_recorder_drains_after_shutdown_until_quiet_within_the_grace(arrivals, ends_at):
+    from services.recorder import drain
+
+    clock = _FakeClock(arrivals)
+    drain(clock, clock.recorder, grace_s=0.5, quiet_s=0.1, clock=clock)
+    assert clock.now == pytest.approx(ends_at, abs=1e-9)

@@ -107,7 +107,9 @@ def test_track_off_the_map_is_a_named_error():
 def test_a_world_without_its_sensors_has_the_same_maps_truth_and_track(paper_short):
     full, bare = build_world(paper_short, 3), build_world(paper_short, 3, sensors=False)
     assert bare.ins is None and bare.z is None
+    assert "truth" not in vars(bare)  # its truth field is built only when asked for (the evaluator never does)
     np.testing.assert_array_equal(bare.truth.values, full.truth.values)
+    assert bare.truth is bare.truth
     np.testing.assert_array_equal(bare.reference.values, full.reference.values)
     np.testing.assert_array_equal(bare.trajectory.p, full.trajectory.p)
     np.testing.assert_array_equal(bare.trajectory.t, full.trajectory.t)

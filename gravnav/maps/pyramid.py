@@ -15,6 +15,12 @@ and every valid node finite (NaN never spreads), and near a gap averages only th
 valid neighbours. Each scale carries its suitability ``A_s`` (§4), computed on that
 scale's grid with the same :class:`~gravnav.maps.suitability.SuitabilityConfig`.
 
+Both are kept on disk beside each other (:mod:`gravnav.maps.array_cache`, the
+suitability cache directory): ``lowpass-<key>.npy``, ``key`` the SHA-256 of the
+map's content hash, ``sigma_s`` and :data:`LOWPASS_VERSION`. A process that finds
+them (the bench's map service, evaluator and figure worker; every run after the
+first) never imports ``scipy.ndimage`` for the pyramid.
+
 Along-track low-pass
 --------------------
 The measured sequence at scale ``s`` is low-passed along track with the same
@@ -31,14 +37,19 @@ in this module are 0-based: ``scales[0]`` is the coarsest, ``scales[-1]`` the ma
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from gravnav.maps.array_cache import load_array, store_array
 from gravnav.maps.grid import GravityMap
-from gravnav.maps.suitability import SuitabilityConfig, lazy_ndimage
+from gravnav.maps.suitability import SuitabilityConfig, default_cache_dir, lazy_ndimage
 from gravnav.maps.suitability import suitability as compute_suitability
+
+#: Bumped whenever the low-pass changes, so stale cache files are not reused.
+LOWPASS_VERSION = "lowpass-v1"
 
 
 def _normalized_lowpass(values: np.ndarray, smooth) -> np.ndarray:
@@ -75,6 +86,31 @@ def lowpass_map(values: np.ndarray, sigma_cells: float) -> np.ndarray:
     if sigma_cells == 0:
         return v.copy()
     return _normalized_lowpass(v, lambda a: lazy_ndimage().gaussian_filter(a, float(sigma_cells), mode="nearest"))
+
+
+def lowpass_cache_path(m: GravityMap, sigma_cells: float, cache_dir: Path | str | None = None) -> Path:
+    """Where the low-pass of ``m`` by ``sigma_cells`` [cells] is cached (module docstring)."""
+    h = hashlib.sha256()
+    h.update(LOWPASS_VERSION.encode())
+    h.update(m.content_hash().encode())
+    h.update(repr(float(sigma_cells)).encode())
+    d = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
+    return d / f"lowpass-{h.hexdigest()}.npy"
+
+
+def cached_lowpass_map(m: GravityMap, sigma_cells: float, *, cache_dir: Path | str | None = None,
+                       cache: bool = True) -> np.ndarray:
+    """:func:`lowpass_map` of ``m.values``, read from the cache when it holds it (else computed and stored).
+
+    ``cache=False`` neither reads nor writes; the values are bit for bit those :func:`lowpass_map` returns.
+    """
+    path = lowpass_cache_path(m, sigma_cells, cache_dir) if cache else None
+    a = load_array(path, m.shape) if path is not None and path.exists() else None
+    if a is None:
+        a = lowpass_map(m.values, sigma_cells)
+        if path is not None:
+            store_array(path, a, "low-pass")
+    return a
 
 
 def lowpass_sequence(z: np.ndarray, sigma_samples: float, *, axis: int = -1) -> np.ndarray:
@@ -199,9 +235,9 @@ def build_pyramid(
     suitability : SuitabilityConfig, optional
         Suitability configuration (default ``SuitabilityConfig()``).
     cache_dir : path, optional
-        Suitability cache directory (None = the default one).
+        Cache directory of the suitability and the low-passed scales (None = the default one).
     cache : bool
-        ``False`` disables the suitability cache.
+        ``False`` disables both caches.
 
     Returns
     -------
@@ -217,7 +253,8 @@ def build_pyramid(
         raise ValueError(f"sigmas_cells must be positive and strictly decreasing (coarse .. fine), got {sig!r}")
     config = SuitabilityConfig() if suitability is None else suitability
     scales = tuple(
-        m.with_values(lowpass_map(m.values, s), name=f"{m.name}@sigma{s:g}") for s in sig
+        m.with_values(cached_lowpass_map(m, s, cache_dir=cache_dir, cache=cache), name=f"{m.name}@sigma{s:g}")
+        for s in sig
     ) + (m,)
     suit = tuple(compute_suitability(sm, config, cache_dir=cache_dir, cache=cache) for sm in scales)
     return MultiScaleMap(scales=scales, suitability=suit, sigmas_cells=sig + (0.0,))

@@ -56,8 +56,8 @@ Cache
 algorithm version. ``cache_dir=None`` means :func:`default_cache_dir`
 (``$GRAVNAV_CACHE/suitability`` when ``GRAVNAV_CACHE`` is set, else
 ``~/.cache/gravnav/suitability``); ``cache=False`` neither reads nor writes.
-Files are written atomically (temporary file + rename), so concurrent processes
-may share a cache directory.
+Files are written atomically (temporary file + rename, :mod:`gravnav.maps.array_cache`),
+so concurrent processes may share a cache directory.
 """
 
 from __future__ import annotations
@@ -66,14 +66,12 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
-import tempfile
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from gravnav.maps.array_cache import cache_root, load_array, store_array
 from gravnav.maps.grid import GravityMap
 
 def lazy_ndimage():
@@ -425,9 +423,7 @@ def suitability_values(values: np.ndarray, dx: float, dy: float, config: Suitabi
 # ---------------------------------------------------------------------------- cache
 def default_cache_dir() -> Path:
     """``$GRAVNAV_CACHE/suitability`` if ``GRAVNAV_CACHE`` is set, else ``~/.cache/gravnav/suitability``."""
-    root = os.environ.get("GRAVNAV_CACHE")
-    base = Path(root).expanduser() if root else Path.home() / ".cache" / "gravnav"
-    return base / "suitability"
+    return cache_root() / "suitability"
 
 
 def cache_key(m: GravityMap, config: SuitabilityConfig) -> str:
@@ -443,32 +439,6 @@ def cache_path(m: GravityMap, config: SuitabilityConfig, cache_dir: Path | str |
     """Where the suitability of ``m`` under ``config`` is cached."""
     d = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
     return d / f"suitability-{cache_key(m, config)}.npy"
-
-
-def _load(path: Path, shape: tuple[int, int]) -> np.ndarray | None:
-    try:
-        a = np.load(path, allow_pickle=False)
-    except (OSError, ValueError):
-        return None
-    if a.shape != tuple(shape) or a.dtype != np.float64:
-        return None
-    return a
-
-
-def _store(path: Path, a: np.ndarray) -> None:
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".suitability-", suffix=".npy.tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.save(f, a, allow_pickle=False)
-            os.chmod(tmp, 0o644)  # mkstemp makes 0600; a cache is meant to be shared
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-    except OSError as exc:
-        warnings.warn(f"could not write the suitability cache {path}: {exc}", RuntimeWarning, stacklevel=3)
 
 
 def suitability(
@@ -499,9 +469,9 @@ def suitability(
     """
     config = SuitabilityConfig() if config is None else config
     path = cache_path(m, config, cache_dir) if cache else None
-    a = _load(path, m.shape) if path is not None and path.exists() else None
+    a = load_array(path, m.shape) if path is not None and path.exists() else None
     if a is None:
         a = suitability_values(m.values, m.dx, m.dy, config)
         if path is not None:
-            _store(path, a)
+            store_array(path, a, "suitability")
     return m.with_values(a, name=f"{m.name}-suitability")

@@ -26,9 +26,10 @@ matcher's stream of random numbers is the same offline and inside a service.
 
 from __future__ import annotations
 
+import functools
 import zlib
-from dataclasses import dataclass
-from typing import Iterator
+from dataclasses import dataclass, field
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -143,7 +144,9 @@ class World:
     truth : GravityMap
         The field the gravimeter measures (reference + map error + offset). For
         measured gravity (``gravimeter.source = "track"``) the reference map itself:
-        the real field has no separate model.
+        the real field has no separate model. Built on first use from ``make_truth``
+        (a world without its sensors, the bus evaluator's, never needs it: the
+        Gaussian error field and ``scipy.ndimage`` are then not paid for).
     trajectory : Trajectory
         The true track.
     ins : InsSolution or None
@@ -161,7 +164,7 @@ class World:
     config: ScenarioConfig
     seed: int
     maps: MultiScaleMap
-    truth: GravityMap
+    make_truth: Callable[[], GravityMap] = field(repr=False)
     trajectory: Trajectory
     ins: InsSolution | None
     z: np.ndarray | None
@@ -170,6 +173,11 @@ class World:
     @property
     def reference(self) -> GravityMap:
         return self.maps.finest
+
+    @functools.cached_property
+    def truth(self) -> GravityMap:
+        """The truth field (see the class docstring), built once."""
+        return self.make_truth()
 
     def raw_epochs(self) -> Iterator[RawEpoch]:
         """The 1 Hz sensor stream in time order."""
@@ -220,28 +228,33 @@ def build_world(config: ScenarioConfig, seed: int, *, sensors: bool = True) -> W
     measured = config.gravimeter.source == "track"
     along_track = not measured and w.map_error_process != "field"
     if measured:
-        truth = ref
+        def make_truth() -> GravityMap:
+            return ref
     elif along_track:  # the diagnostic world: the misfit is a Markov process along the true track
-        truth = ref.with_values(ref.values + float(w.datum_offset_mgal), name=f"{ref.name}-truth")
+        def make_truth() -> GravityMap:
+            return ref.with_values(ref.values + float(w.datum_offset_mgal), name=f"{ref.name}-truth")
     else:
-        truth = synthetic.truth_field(
-            ref,
-            np.random.default_rng(ss_map),
-            error_sigma_mgal=w.map_error_sigma_mgal,
-            correlation_m=w.map_error_correlation_m,
-            datum_offset_mgal=w.datum_offset_mgal,
-        )
+        def make_truth() -> GravityMap:
+            return synthetic.truth_field(
+                ref,
+                np.random.default_rng(ss_map),
+                error_sigma_mgal=w.map_error_sigma_mgal,
+                correlation_m=w.map_error_correlation_m,
+                datum_offset_mgal=w.datum_offset_mgal,
+            )
     if not sensors:
-        return World(config=config, seed=int(seed), maps=maps, truth=truth, trajectory=traj, ins=None, z=None,
+        return World(config=config, seed=int(seed), maps=maps, make_truth=make_truth, trajectory=traj, ins=None, z=None,
                      track=track)
+    truth = make_truth()
     world_ins = InsErrorModel(config.ins, latitude_of(ref))
     ins = simulate_ins(traj, world_ins, np.random.default_rng(ss_ins))
     if measured:
         z = measured_readings(track, traj) + config.gravimeter.systematic(traj.t)
     else:
-        field = truth.interp(traj.p)
+        g_true = truth.interp(traj.p)
         if along_track:
-            field = field + sample_along_track(w.map_error_process, w.map_error_sigma_mgal, w.map_error_one_over_e_m,
-                                               along_track_distance(traj.p), np.random.default_rng(ss_map))
-        z = config.gravimeter.measure(field, traj.t, np.random.default_rng(ss_grav))
-    return World(config=config, seed=int(seed), maps=maps, truth=truth, trajectory=traj, ins=ins, z=z, track=track)
+            g_true = g_true + sample_along_track(w.map_error_process, w.map_error_sigma_mgal, w.map_error_one_over_e_m,
+                                                 along_track_distance(traj.p), np.random.default_rng(ss_map))
+        z = config.gravimeter.measure(g_true, traj.t, np.random.default_rng(ss_grav))
+    return World(config=config, seed=int(seed), maps=maps, make_truth=lambda: truth, trajectory=traj, ins=ins, z=z,
+                 track=track)

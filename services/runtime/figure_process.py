@@ -22,12 +22,12 @@ import multiprocessing.connection
 from gravnav.plots import warm_up
 
 _log = logging.getLogger("gravnav.services.figures")
-#: How long a closed worker may take to go before it is terminated [s].
+#: How long a terminated worker may take to go before it is killed [s].
 CLOSE_GRACE_S = 2.0
 
 
 class FigureProcess:
-    """One warmed-up figure worker; a context manager (closed: the worker is told to go, never waited for)."""
+    """One warmed-up figure worker; a context manager (closed: the worker is terminated)."""
 
     def __init__(self, map_config=None):
         self.map_config = map_config
@@ -46,16 +46,20 @@ class FigureProcess:
         return self
 
     def close(self) -> None:
-        """Tell the worker to go; one still busy (a warm-up cut short, a figure that hangs) is terminated."""
+        """Stop the worker: what it drew is on disk, whatever it still does is not waited for (terminated).
+
+        Terminating at once takes ~10 ms; letting it wind down its interpreter took 0.14-0.25 s at the end of
+        every bench (the evaluator's exit, which the launcher waits for)."""
         if self.executor is None:
             return
         processes = list(getattr(self.executor, "_processes", {}).values())  # no public handle on the workers
         self.executor.shutdown(wait=False, cancel_futures=True)
         for proc in processes:
+            proc.terminate()
             # the executor's own thread reaps the worker: wait on its sentinel (readable once it has exited),
             # never join it from here as well (two waits on one child race: one of them sees it alive)
             if not multiprocessing.connection.wait([proc.sentinel], timeout=CLOSE_GRACE_S):
-                proc.terminate()
+                proc.kill()
         self.executor = None
 
     def __enter__(self) -> "FigureProcess":
