@@ -47,7 +47,6 @@ import contextlib
 import functools
 import logging
 import queue
-import sys
 import threading
 import time
 from pathlib import Path
@@ -63,7 +62,7 @@ from services.runtime.logs import log_event, setup_logging
 from services.runtime.presence import Presence, follow
 from services.runtime.sample_feed import library_sample
 from services.runtime.scoring import latency_ms, outages, write_run
-from services.runtime.service import REJECTIONS, ServiceRuntime
+from services.runtime.service import REJECTIONS, ServiceRuntime, exit_process
 from services.runtime.zenoh_config import add_zenoh_args, zenoh_config_from_args
 
 
@@ -516,4 +515,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())

@@ -49,7 +49,6 @@ import argparse
 import logging
 import math
 import re
-import sys
 import threading
 from dataclasses import dataclass
 from typing import Callable
@@ -63,7 +62,7 @@ from messages import keys
 from messages.codec import DecodeError, decode, encode
 from messages.types import ErrorReply, MapInfo, Message, PointReply, PointRequest, TileReply, TileRequest
 from services.runtime.logs import log_event, setup_logging
-from services.runtime.service import ServiceRuntime
+from services.runtime.service import ServiceRuntime, exit_process
 from services.runtime.zenoh_config import add_zenoh_args, zenoh_config_from_args
 
 #: Default largest tile answered [nodes] (``--max-tile-cells``).
@@ -406,4 +405,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())

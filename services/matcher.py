@@ -71,7 +71,6 @@ import dataclasses
 import json
 import logging
 import queue
-import sys
 import threading
 import time
 
@@ -86,7 +85,7 @@ from services.runtime.input_watch import STALE_AFTER_S, InputWatch
 from services.runtime.logs import log_event, setup_logging
 from services.runtime.matching import RunState, fix_message, new_run_state
 from services.runtime.presence import Presence, follow
-from services.runtime.service import ServiceRuntime, new_instance_id
+from services.runtime.service import ServiceRuntime, exit_process, new_instance_id
 from services.runtime.zenoh_config import add_zenoh_args, zenoh_config_from_args
 
 #: Queue between the zenoh callbacks and the matcher loop [messages].
@@ -357,4 +356,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())

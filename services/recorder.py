@@ -77,7 +77,7 @@ from services.files.segments import next_segment, segment_path
 from services.runtime.flow_control import ProgressReporter
 from services.runtime.foxglove_feed import prepare_foxglove
 from services.runtime.logs import log_event, setup_logging
-from services.runtime.service import ServiceRuntime
+from services.runtime.service import ServiceRuntime, exit_process
 from services.runtime.zenoh_config import add_zenoh_args, zenoh_config_from_args
 
 SERVICE = "recorder"
@@ -476,4 +476,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())

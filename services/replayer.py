@@ -53,7 +53,7 @@ from services.runtime.flow_control import Credits
 from services.runtime.logs import log_event, setup_logging
 from services.runtime.run_context import serve_run_info
 from services.runtime.scenario_args import cruise_config
-from services.runtime.service import ServiceRuntime
+from services.runtime.service import ServiceRuntime, exit_process
 from services.runtime.world_source import serve_world
 from services.runtime.zenoh_config import add_zenoh_args, zenoh_config_from_args
 from services.runtime.stream_source import (
@@ -264,4 +264,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())

@@ -25,7 +25,7 @@ import sys
 from services.runtime.epoch_batches import add_epoch_batch_arg, check_epoch_batch_arg
 from services.runtime.logs import setup_logging
 from services.runtime.scenario_args import add_scenario_args, scenario_from_args
-from services.runtime.service import ServiceRuntime
+from services.runtime.service import ServiceRuntime, exit_process
 from services.runtime.world_source import serve_world
 from services.runtime.zenoh_config import add_zenoh_args, zenoh_config_from_args
 
@@ -71,4 +71,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())

@@ -30,6 +30,7 @@ from __future__ import annotations
 import logging
 import os
 import signal
+import sys
 import threading
 import time
 import uuid
@@ -43,6 +44,23 @@ from messages.sequence import SequenceTracker, Stamper
 from messages.types import Message, ServiceStatus
 from services.runtime.logs import log_event
 from services.runtime.zenoh_config import zenoh_config
+
+
+def exit_process(rc: int) -> None:
+    """End a service process with exit code ``rc`` without the interpreter's teardown (its ``__main__``'s last call).
+
+    Everything a service writes is written and closed, and its session closed, when its ``main`` returns; what
+    the interpreter then does (freeing every object and module, joining nothing that matters) took 0.3-0.5 s
+    per process at the end of a bench (the evaluator, the matchers, the map service: measured 2026-12-24), and
+    the launcher waits for their exit codes. The logs and the standard streams are flushed first.
+    """
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed or broken pipe: nothing left to say
+            pass
+    os._exit(rc if isinstance(rc, int) else 1)
 
 
 #: Counters of the messages a runtime refuses besides the malformed ones (they appear in every status).
