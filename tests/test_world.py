@@ -110,6 +110,9 @@ def test_a_world_without_its_sensors_has_the_same_maps_truth_and_track(paper_sho
     assert "truth" not in vars(bare)  # its truth field is built only when asked for (the evaluator never does)
     np.testing.assert_array_equal(bare.truth.values, full.truth.values)
     assert bare.truth is bare.truth
+    import pickle
+
+    np.testing.assert_array_equal(pickle.loads(pickle.dumps(bare)).truth.values, full.truth.values)  # still a value
     np.testing.assert_array_equal(bare.reference.values, full.reference.values)
     np.testing.assert_array_equal(bare.trajectory.p, full.trajectory.p)
     np.testing.assert_array_equal(bare.trajectory.t, full.trajectory.t)

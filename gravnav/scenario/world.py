@@ -227,21 +227,7 @@ def build_world(config: ScenarioConfig, seed: int, *, sensors: bool = True) -> W
     w = config.world
     measured = config.gravimeter.source == "track"
     along_track = not measured and w.map_error_process != "field"
-    if measured:
-        def make_truth() -> GravityMap:
-            return ref
-    elif along_track:  # the diagnostic world: the misfit is a Markov process along the true track
-        def make_truth() -> GravityMap:
-            return ref.with_values(ref.values + float(w.datum_offset_mgal), name=f"{ref.name}-truth")
-    else:
-        def make_truth() -> GravityMap:
-            return synthetic.truth_field(
-                ref,
-                np.random.default_rng(ss_map),
-                error_sigma_mgal=w.map_error_sigma_mgal,
-                correlation_m=w.map_error_correlation_m,
-                datum_offset_mgal=w.datum_offset_mgal,
-            )
+    make_truth = functools.partial(_truth_field, w, ref, ss_map, measured=measured, along_track=along_track)
     if not sensors:
         return World(config=config, seed=int(seed), maps=maps, make_truth=make_truth, trajectory=traj, ins=None, z=None,
                      track=track)
@@ -256,5 +242,23 @@ def build_world(config: ScenarioConfig, seed: int, *, sensors: bool = True) -> W
             g_true = g_true + sample_along_track(w.map_error_process, w.map_error_sigma_mgal, w.map_error_one_over_e_m,
                                                  along_track_distance(traj.p), np.random.default_rng(ss_map))
         z = config.gravimeter.measure(g_true, traj.t, np.random.default_rng(ss_grav))
-    return World(config=config, seed=int(seed), maps=maps, make_truth=lambda: truth, trajectory=traj, ins=ins, z=z,
-                 track=track)
+    world = World(config=config, seed=int(seed), maps=maps, make_truth=make_truth, trajectory=traj, ins=ins, z=z,
+                  track=track)
+    world.__dict__["truth"] = truth  # the cached_property's slot: built once, here, for the readings
+    return world
+
+
+def _truth_field(w, ref: GravityMap, ss_map: np.random.SeedSequence, *, measured: bool,
+                 along_track: bool) -> GravityMap:
+    """The field the gravimeter measures (``World.truth``), from the world config ``w`` and the map-error seed."""
+    if measured:
+        return ref
+    if along_track:  # the diagnostic world: the misfit is a Markov process along the true track
+        return ref.with_values(ref.values + float(w.datum_offset_mgal), name=f"{ref.name}-truth")
+    return synthetic.truth_field(
+        ref,
+        np.random.default_rng(ss_map),
+        error_sigma_mgal=w.map_error_sigma_mgal,
+        correlation_m=w.map_error_correlation_m,
+        datum_offset_mgal=w.datum_offset_mgal,
+    )
