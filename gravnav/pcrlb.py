@@ -100,6 +100,7 @@ from gravnav.map_error_process import n_states as map_error_states
 __all__ = [
     "InsErrorModelLike",
     "IntervalTransitions",
+    "IntervalTransitionsBuilder",
     "PcrlbResult",
     "ins_interval_transitions",
     "interval_headings",
@@ -270,6 +271,78 @@ def _power(step, m: int, n: int):
     return result
 
 
+class IntervalTransitionsBuilder:
+    """:func:`ins_interval_transitions` one interval at a time (the same matrices, bit for bit).
+
+    A streaming consumer (the bus evaluator) composes each interval as its matching
+    sample arrives, instead of all of them at the end; each interval is composed on
+    its own, from the same memoized steps and runs, so the result does not depend on
+    how the intervals were handed in.
+    """
+
+    def __init__(self, model: InsErrorModelLike, dt_sub: float, *, heading_quantum_rad: float = 0.0):
+        if not dt_sub > 0.0:
+            raise ValueError(f"dt_sub must be > 0, got {dt_sub!r}")
+        if not heading_quantum_rad >= 0.0:
+            raise ValueError(f"heading_quantum_rad must be >= 0, got {heading_quantum_rad!r}")
+        p0 = _sym(np.asarray(model.initial_covariance(), dtype=float))
+        if p0.ndim != 2 or p0.shape[0] != p0.shape[1] or p0.shape[0] < 2:
+            raise ValueError(f"initial_covariance() must be a square (n, n) array with n >= 2, got {p0.shape}")
+        n = int(p0.shape[0])
+        if getattr(model, "n_states", n) != n:
+            raise ValueError(f"model.n_states = {model.n_states} disagrees with initial_covariance() {p0.shape}")
+        self.model, self.dt_sub, self.quantum, self.p0, self.n = model, float(dt_sub), heading_quantum_rad, p0, n
+        self._steps: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        self._runs: dict[tuple[float, int], tuple[np.ndarray, np.ndarray]] = {}
+        self._phis: list[np.ndarray] = []
+        self._qds: list[np.ndarray] = []
+
+    def __len__(self) -> int:
+        """Intervals added so far."""
+        return len(self._phis)
+
+    def _one_step(self, psi: float):
+        if psi not in self._steps:
+            n = self.n
+            phi, q = self.model.discretize(psi, self.dt_sub)
+            phi = np.asarray(phi, dtype=float)
+            q = np.asarray(q, dtype=float)
+            if phi.shape != (n, n) or q.shape != (n, n):
+                raise ValueError(f"discretize must return two ({n}, {n}) arrays, got {phi.shape}, {q.shape}")
+            self._steps[psi] = (phi, _sym(q))
+        return self._steps[psi]
+
+    def _run(self, psi: float, m: int):
+        key = (psi, m)
+        if key not in self._runs:
+            self._runs[key] = _power(self._one_step(psi), m, self.n)
+        return self._runs[key]
+
+    def add(self, headings) -> None:
+        """Compose one interval from its sub-step headings [rad] (empty: a zero-length interval)."""
+        n = self.n
+        h = np.atleast_1d(np.asarray(headings, dtype=float)).reshape(-1)
+        if not np.all(np.isfinite(h)):
+            raise ValueError("headings must be finite")
+        if self.quantum > 0.0:
+            h = np.round(h / self.quantum) * self.quantum
+        acc = (np.eye(n), np.zeros((n, n)))
+        if h.size:
+            cuts = np.flatnonzero(np.diff(h) != 0.0) + 1
+            starts = np.concatenate([[0], cuts])
+            ends = np.concatenate([cuts, [h.size]])
+            for a, b in zip(starts, ends):
+                acc = _compose(acc, self._run(float(h[a]), int(b - a)))
+        self._phis.append(acc[0])
+        self._qds.append(acc[1])
+
+    def result(self) -> IntervalTransitions:
+        """The intervals added so far."""
+        n = self.n
+        return IntervalTransitions(phi=np.array(self._phis).reshape(-1, n, n), qd=np.array(self._qds).reshape(-1, n, n),
+                                   p0=self.p0)
+
+
 def ins_interval_transitions(
     model: InsErrorModelLike, headings, dt_sub: float, *, heading_quantum_rad: float = 0.0
 ) -> IntervalTransitions:
@@ -278,7 +351,8 @@ def ins_interval_transitions(
     For interval ``k`` with sub-step headings ``psi_1..psi_m``:
     ``Phi = Phi(psi_m) ... Phi(psi_1)``, ``Q = sum_j Phi(psi_m)..Phi(psi_{j+1}) Q(psi_j) (..)^T``.
     Runs of equal heading (straight legs) are powered by repeated squaring, and
-    ``model.discretize`` is called once per distinct heading.
+    ``model.discretize`` is called once per distinct heading
+    (:class:`IntervalTransitionsBuilder`, one interval at a time).
 
     Parameters
     ----------
@@ -299,54 +373,10 @@ def ins_interval_transitions(
     -------
     IntervalTransitions
     """
-    if not dt_sub > 0.0:
-        raise ValueError(f"dt_sub must be > 0, got {dt_sub!r}")
-    if not heading_quantum_rad >= 0.0:
-        raise ValueError(f"heading_quantum_rad must be >= 0, got {heading_quantum_rad!r}")
-    p0 = _sym(np.asarray(model.initial_covariance(), dtype=float))
-    if p0.ndim != 2 or p0.shape[0] != p0.shape[1] or p0.shape[0] < 2:
-        raise ValueError(f"initial_covariance() must be a square (n, n) array with n >= 2, got {p0.shape}")
-    n = int(p0.shape[0])
-    if getattr(model, "n_states", n) != n:
-        raise ValueError(f"model.n_states = {model.n_states} disagrees with initial_covariance() {p0.shape}")
-    steps: dict[float, tuple[np.ndarray, np.ndarray]] = {}
-    runs: dict[tuple[float, int], tuple[np.ndarray, np.ndarray]] = {}
-
-    def one_step(psi: float):
-        if psi not in steps:
-            phi, q = model.discretize(psi, dt_sub)
-            phi = np.asarray(phi, dtype=float)
-            q = np.asarray(q, dtype=float)
-            if phi.shape != (n, n) or q.shape != (n, n):
-                raise ValueError(f"discretize must return two ({n}, {n}) arrays, got {phi.shape}, {q.shape}")
-            steps[psi] = (phi, _sym(q))
-        return steps[psi]
-
-    def run(psi: float, m: int):
-        key = (psi, m)
-        if key not in runs:
-            runs[key] = _power(one_step(psi), m, n)
-        return runs[key]
-
-    phis, qds = [], []
+    builder = IntervalTransitionsBuilder(model, dt_sub, heading_quantum_rad=heading_quantum_rad)
     for hs in headings:
-        h = np.atleast_1d(np.asarray(hs, dtype=float)).reshape(-1)
-        if not np.all(np.isfinite(h)):
-            raise ValueError("headings must be finite")
-        if heading_quantum_rad > 0.0:
-            h = np.round(h / heading_quantum_rad) * heading_quantum_rad
-        acc = (np.eye(n), np.zeros((n, n)))
-        if h.size:
-            cuts = np.flatnonzero(np.diff(h) != 0.0) + 1
-            starts = np.concatenate([[0], cuts])
-            ends = np.concatenate([cuts, [h.size]])
-            for a, b in zip(starts, ends):
-                acc = _compose(acc, run(float(h[a]), int(b - a)))
-        phis.append(acc[0])
-        qds.append(acc[1])
-    phi = np.array(phis).reshape(-1, n, n)
-    qd = np.array(qds).reshape(-1, n, n)
-    return IntervalTransitions(phi=phi, qd=qd, p0=p0)
+        builder.add(hs)
+    return builder.result()
 
 
 # --------------------------------------------------------------------------- recursion

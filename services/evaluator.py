@@ -240,6 +240,12 @@ class Evaluation:
         self.truth_times: set[int] = set()  # every truth time handled: one that comes twice counts once
         self.rebuilt: dict | None = None
         self.wake = threading.Event()
+        from gravnav.experiment.bound import SampleTransitions
+
+        # the bound's interval transitions, composed by the main thread as the samples come (off the run's end)
+        self.transitions = SampleTransitions(world)
+        self.sample_times: queue.SimpleQueue = queue.SimpleQueue()  # (k, t [s]) of each new sample, from the callback
+        self.pending_times: dict[int, float] = {}
 
     # -- zenoh callbacks
     def on_truth(self, msg: Truth | TruthBatch) -> None:
@@ -261,9 +267,25 @@ class Evaluation:
     def on_sample(self, msg: Sample) -> None:
         """One of the source's matching samples (one that comes twice counts once)."""
         with self.book.lock:
-            if msg.k not in self.bus_samples:
+            if msg.k in self.bus_samples:
+                new = False
+            else:
+                new = True
                 self.bus_samples[int(msg.k)] = library_sample(msg, int(msg.k))
+        if new:
+            self.sample_times.put((int(msg.k), self.bus_samples[int(msg.k)].t))
         self.book.add_sample_time(int(msg.t_ns), int(msg.end_t_ns))
+
+    def compose_transitions(self) -> None:
+        """Add the samples that came since the last call, in ``k`` order, to the bound's transitions (main thread)."""
+        while True:
+            try:
+                k, t = self.sample_times.get_nowait()
+            except queue.Empty:
+                break
+            self.pending_times[k] = t
+        while (k := len(self.transitions.times)) in self.pending_times:
+            self.transitions.add(self.pending_times.pop(k))
 
     def run_samples(self) -> list:
         """The run's matching samples in order: the source's, all of them; else formed here from the whole world."""
@@ -412,6 +434,7 @@ class Evaluation:
             self.publish_pending()
             self.progress.handled(*self.truth_seen)
             self.progress.tick()
+            self.compose_transitions()
             if self.complete():
                 return True
             if self.book.eos is not None and time.monotonic() - self.last_activity() > finish_timeout_s:
@@ -430,6 +453,7 @@ class Evaluation:
         """
         self.publish_pending(final=True)
         self.samples = self.run_samples()
+        self.compose_transitions()
         book = self.book
         bus = bus_section(self.rt, book, self.labels, wall_s, [s.t for s in self.samples], self.presence)
         if self.rebuilt is not None:
@@ -439,7 +463,7 @@ class Evaluation:
                  for label in self.labels}
         fixes = {label: book.fixes.get(label, []) for label in self.labels}
         results = write_run(out, self.info, self.world, self.samples, fixes, names, book.truth, bus,
-                            figure_executor=figure_executor)
+                            figure_executor=figure_executor, transitions=self.transitions.transitions_for(self.samples))
         self.status_pub.put(self.rt.status_message("done", {"results": str(out / "results.json"),
                                                             "matchers": len(results["matchers"])}))
         self.progress.finish()

@@ -131,6 +131,51 @@ def test_interval_transitions_cache_discretizations(tiny_setup):
     assert coarse.calls < 70
 
 
+def test_interval_transitions_one_interval_at_a_time_are_the_same_to_the_bit(tiny_setup):
+    from gravnav.pcrlb import IntervalTransitionsBuilder
+
+    model, psi, p, idx, ins, s = tiny_setup
+    builder = IntervalTransitionsBuilder(TinyIns(), 1.0)
+    for hs in interval_headings(psi, idx):
+        builder.add(hs)
+        assert len(builder) <= len(idx) - 1
+    got = builder.result()
+    assert len(builder) == len(idx) - 1
+    np.testing.assert_array_equal(got.phi, ins.phi)
+    np.testing.assert_array_equal(got.qd, ins.qd)
+    np.testing.assert_array_equal(got.p0, ins.p0)
+    with pytest.raises(ValueError, match="finite"):
+        builder.add([0.1, np.nan])
+    with pytest.raises(ValueError, match="dt_sub"):
+        IntervalTransitionsBuilder(TinyIns(), 0.0)
+
+
+def test_the_evaluators_transitions_as_the_samples_come_equal_the_bounds_own():
+    from gravnav.experiment.bound import SampleTransitions, accuracy_bounds, bound_inputs
+    from gravnav.scenario.config import load_scenario
+    from gravnav.scenario.world import build_world
+    import dataclasses
+
+    cfg = load_scenario("paper-sim")
+    cfg = dataclasses.replace(cfg, trajectory=dataclasses.replace(cfg.trajectory, duration_h=1.0))
+    world = build_world(cfg, 2)
+    samples = world.matching_samples()
+    ahead = SampleTransitions(build_world(cfg, 2, sensors=False))
+    for smp in samples:
+        assert ahead.add(smp.t)
+    assert not ahead.add(samples[3].t)  # one that comes again (or late) is ignored
+    trans = ahead.transitions_for(samples)
+    own = bound_inputs(world, samples)[2]
+    np.testing.assert_array_equal(trans.phi, own.phi)
+    np.testing.assert_array_equal(trans.qd, own.qd)
+    a = accuracy_bounds(world, samples, score_from=5, per_sample=True)
+    b = accuracy_bounds(world, samples, score_from=5, per_sample=True, transitions=trans)
+    np.testing.assert_array_equal(a.pop("pcrlb_per_sample_m"), b.pop("pcrlb_per_sample_m"))
+    assert a.keys() == b.keys() and all(a[k] == b[k] or a[k] is b[k] for k in a if not isinstance(a[k], np.ndarray))
+    assert ahead.transitions_for(samples[:-1]) is None  # not the samples it saw: the bound composes its own
+    assert ahead.transitions_for(samples[1:]) is None
+
+
 def test_interval_transitions_heading_matters():
     model = TinyIns()
     a = ins_interval_transitions(model, [np.zeros(60)], 1.0)

@@ -54,6 +54,8 @@ import numpy as np
 
 from gravnav.misfit import MisfitModel, estimate_misfit
 from gravnav.pcrlb import (
+    IntervalTransitions,
+    IntervalTransitionsBuilder,
     along_track_distance,
     ins_interval_transitions,
     interval_headings,
@@ -131,8 +133,49 @@ def _scored_rmse(result, scored: np.ndarray | None, score_from: int) -> float:
     return float(np.sqrt(np.mean(result.rmse_bound_m[scored] ** 2)))
 
 
-def bound_inputs(world, samples: list[MatchingSample]):
+class SampleTransitions:
+    """The bound's interval transitions of ``world``, composed as its matching samples arrive.
+
+    A streaming consumer (the bus evaluator) adds each sample's time in order; at the
+    end :meth:`transitions_for` hands :func:`bound_inputs` the composed intervals, the
+    same to the bit as composing them all there (measured: 0.5 s of the paper-sim
+    bound's 0.86 s, 0.95 of realistic-alaska's 1.85 s, moved off the run's serial end),
+    or None when the samples are not those it saw (one lost, one out of order).
+    """
+
+    def __init__(self, world):
+        from gravnav.scenario.world import latitude_of
+
+        traj = world.trajectory
+        self._t_raw, self._heading = traj.t, traj.heading
+        self._builder = IntervalTransitionsBuilder(InsErrorModel(world.config.ins, latitude_of(world.reference)),
+                                                   traj.dt)
+        self._last: int | None = None  # raw-epoch index of the last sample added
+        self.times: list[float] = []
+
+    def add(self, t: float) -> bool:
+        """The next matching sample's time [s]; False (ignored) unless it comes after the last one."""
+        if self.times and not t > self.times[-1]:
+            return False
+        i = int(np.searchsorted(self._t_raw, t - 1e-9))
+        if self._last is not None:
+            self._builder.add(self._heading[self._last:i])
+        self._last = i
+        self.times.append(float(t))
+        return True
+
+    def transitions_for(self, samples: list[MatchingSample]) -> IntervalTransitions | None:
+        """The composed intervals if ``samples`` are the ones added (by time, in order), else None."""
+        if [float(s.t) for s in samples] != self.times:
+            return None
+        return self._builder.result()
+
+
+def bound_inputs(world, samples: list[MatchingSample], transitions: IntervalTransitions | None = None):
     """What every bound of ``world`` is computed from, at its matching samples.
+
+    ``transitions``: the interval transitions already composed for these samples
+    (:class:`SampleTransitions`); None composes them here.
 
     Returns
     -------
@@ -151,13 +194,16 @@ def bound_inputs(world, samples: list[MatchingSample]):
     traj = world.trajectory
     idx = np.searchsorted(traj.t, np.array([s.t for s in samples]) - 1e-9)
     p_true = traj.p[idx]
-    model = InsErrorModel(cfg.ins, latitude_of(world.reference))
-    trans = ins_interval_transitions(model, interval_headings(traj.heading, idx), traj.dt)
+    if transitions is not None and len(transitions.phi) == max(len(samples) - 1, 0):
+        trans = transitions
+    else:
+        model = InsErrorModel(cfg.ins, latitude_of(world.reference))
+        trans = ins_interval_transitions(model, interval_headings(traj.heading, idx), traj.dt)
     return p_true, world.reference.gradient(p_true), trans, along_track_distance(traj.p)[idx]
 
 
 def accuracy_bounds(world, samples: list[MatchingSample], *, score_from: int, per_sample: bool = False,
-                    scored: np.ndarray | None = None) -> dict:
+                    scored: np.ndarray | None = None, transitions: IntervalTransitions | None = None) -> dict:
     """PCRLB figures of ``world`` over the scored matching samples (``scored``; default from ``score_from`` on).
 
     Returns
@@ -173,7 +219,7 @@ def accuracy_bounds(world, samples: list[MatchingSample], *, score_from: int, pe
         ``pcrlb_gaussian_per_sample_m``.
     """
     traj = world.trajectory
-    p_true, grad, trans, dist = bound_inputs(world, samples)
+    p_true, grad, trans, dist = bound_inputs(world, samples, transitions)
     misfit = sample_misfit(world, samples, p_true, dist)
     noise = noise_model(world, misfit)
     sigma_v, sigma_map = noise["sigma_v"], noise["sigma_map"]

@@ -142,7 +142,7 @@ def score_run(run: MatcherRun, p_true: np.ndarray, *, score_from: int, success_r
 
 
 def assemble_task(world: World, samples: list[MatchingSample], runs: list[MatcherRun], truths: list[np.ndarray],
-                  score_from: int | None = None) -> dict:
+                  score_from: int | None = None, transitions=None) -> dict:
     """Score matcher runs of one world and add the bound: the task result of :func:`run_task`.
 
     Parameters
@@ -155,6 +155,9 @@ def assemble_task(world: World, samples: list[MatchingSample], runs: list[Matche
         True position at each fix of each run [m].
     score_from : int, optional
         First scored matching sample; default the scenario's ``experiment.score_from``.
+    transitions : IntervalTransitions, optional
+        The bound's interval transitions, composed while the samples arrived
+        (:class:`gravnav.experiment.bound.SampleTransitions`); None composes them here.
     """
     from gravnav.experiment.bound import accuracy_bounds
 
@@ -175,7 +178,8 @@ def assemble_task(world: World, samples: list[MatchingSample], runs: list[Matche
         if np.isfinite(radius).any():  # the search radius the matcher used (for the suitability figure)
             tracks[run.label + ".search_radius_m"] = radius
     bounds = accuracy_bounds(world, samples, score_from=score_from, per_sample=True,
-                             scored=scored_mask(len(samples), score_from=score_from, on_grid=on_grid, score_on=exp.score_on))
+                             scored=scored_mask(len(samples), score_from=score_from, on_grid=on_grid, score_on=exp.score_on),
+                             transitions=transitions)
     tracks["pcrlb"] = bounds.pop("pcrlb_per_sample_m")
     if "pcrlb_gaussian_per_sample_m" in bounds:
         tracks["pcrlb_gaussian"] = bounds.pop("pcrlb_gaussian_per_sample_m")

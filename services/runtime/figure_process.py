@@ -15,6 +15,7 @@ worker's own 0.8-0.9 s of CPU fall where the source is still building its world.
 from __future__ import annotations
 
 import concurrent.futures
+import gc
 import logging
 import multiprocessing
 import multiprocessing.connection
@@ -60,7 +61,11 @@ class FigureProcess:
             # never join it from here as well (two waits on one child race: one of them sees it alive)
             if not multiprocessing.connection.wait([proc.sentinel], timeout=CLOSE_GRACE_S):
                 proc.kill()
+        # its worker gone, the executor's thread ends at once; joining it and dropping the executor releases the
+        # queues' semaphores now (a process that then ends without the interpreter's teardown leaks none)
+        self.executor.shutdown(wait=True)
         self.executor = None
+        gc.collect()
 
     def __enter__(self) -> "FigureProcess":
         return self.start()

@@ -89,7 +89,7 @@ def outages(fixes: list[Fix], t_samples) -> list[dict]:
 
 
 def write_run(out: Path, info: RunInfo, world, samples, fixes: dict[str, list[Fix]], names: dict[str, str],
-              truth: dict[int, np.ndarray], bus: dict, *, figure_executor=None) -> dict:
+              truth: dict[int, np.ndarray], bus: dict, *, figure_executor=None, transitions=None) -> dict:
     """Score every matcher, write results.json, tracks, report and plots into ``out``; return the results.
 
     Parameters
@@ -105,6 +105,9 @@ def write_run(out: Path, info: RunInfo, world, samples, fixes: dict[str, list[Fi
     figure_executor : concurrent.futures.Executor, optional
         Draws some of the figures beside this process (``gravnav.plots.EXECUTOR_KINDS``;
         ``services.runtime.figure_process``).
+    transitions : IntervalTransitions, optional
+        The bound's interval transitions composed as the samples came
+        (:class:`gravnav.experiment.bound.SampleTransitions`); None composes them here.
     """
     from gravnav.experiment.plan import Experiment, ExperimentRun
     from gravnav.experiment.results import build_results, write_results
@@ -122,7 +125,7 @@ def write_run(out: Path, info: RunInfo, world, samples, fixes: dict[str, list[Fi
         runs.append(run)
         truths.append(np.array([truth.get(s_to_ns(f.t), nan) for f in run.fixes]))
         cases.append(Case(label, names[label], options))
-    task = assemble_task(world, samples, runs, truths)
+    task = assemble_task(world, samples, runs, truths, transitions=transitions)
     exp = Experiment(name=info.scenario, description=config.description,
                      reference="scenarios" if config.name in ("strong", "flat", "striped") else "simulation",
                      runs=(ExperimentRun(config, tuple(cases)),))
