@@ -453,7 +453,10 @@ class Evaluation:
         """
         self.publish_pending(final=True)
         self.samples = self.run_samples()
+        ahead = len(self.transitions.times)
         self.compose_transitions()
+        log_event(self.log, "bound_transitions", samples=len(self.transitions.times), composed_at_end=len(
+            self.transitions.times) - ahead, used=self.transitions.transitions_for(self.samples) is not None)
         book = self.book
         bus = bus_section(self.rt, book, self.labels, wall_s, [s.t for s in self.samples], self.presence)
         if self.rebuilt is not None:
