@@ -276,9 +276,15 @@ class IntervalTransitionsBuilder:
 
     A streaming consumer (the bus evaluator) composes each interval as its matching
     sample arrives, instead of all of them at the end; each interval is composed on
-    its own, from the same memoized steps and runs, so the result does not depend on
-    how the intervals were handed in.
+    its own from memoized steps and runs (deterministic: a step computed again is the
+    same to the bit), so the result does not depend on how the intervals were handed
+    in. The memo is dropped once it holds :data:`MEMO_LIMIT` headings: a day-long run
+    turning all the time has a new heading at almost every epoch (2.3 kB of matrices
+    each, twice), and a builder lives as long as its run.
     """
+
+    #: Distinct headings memoized at most before the memo is dropped [-] (~5 MB of matrices).
+    MEMO_LIMIT = 1024
 
     def __init__(self, model: InsErrorModelLike, dt_sub: float, *, heading_quantum_rad: float = 0.0):
         if not dt_sub > 0.0:
@@ -335,6 +341,9 @@ class IntervalTransitionsBuilder:
                 acc = _compose(acc, self._run(float(h[a]), int(b - a)))
         self._phis.append(acc[0])
         self._qds.append(acc[1])
+        if len(self._steps) > self.MEMO_LIMIT:
+            self._steps.clear()
+            self._runs.clear()
 
     def result(self) -> IntervalTransitions:
         """The intervals added so far."""

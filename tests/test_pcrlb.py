@@ -144,6 +144,13 @@ def test_interval_transitions_one_interval_at_a_time_are_the_same_to_the_bit(tin
     np.testing.assert_array_equal(got.phi, ins.phi)
     np.testing.assert_array_equal(got.qd, ins.qd)
     np.testing.assert_array_equal(got.p0, ins.p0)
+    small = IntervalTransitionsBuilder(TinyIns(), 1.0)
+    small.MEMO_LIMIT = 5  # a run that turns all day: the memo is dropped, the matrices are the same to the bit
+    for hs in interval_headings(psi, idx):
+        small.add(hs)
+        assert len(small._steps) <= 5 + 60
+    np.testing.assert_array_equal(small.result().phi, ins.phi)
+    np.testing.assert_array_equal(small.result().qd, ins.qd)
     with pytest.raises(ValueError, match="finite"):
         builder.add([0.1, np.nan])
     with pytest.raises(ValueError, match="dt_sub"):
