@@ -266,14 +266,13 @@ class Evaluation:
 
     def on_sample(self, msg: Sample) -> None:
         """One of the source's matching samples (one that comes twice counts once)."""
+        k = int(msg.k)
         with self.book.lock:
-            if msg.k in self.bus_samples:
-                new = False
-            else:
-                new = True
-                self.bus_samples[int(msg.k)] = library_sample(msg, int(msg.k))
+            new = k not in self.bus_samples
+            if new:
+                self.bus_samples[k] = library_sample(msg, k)
         if new:
-            self.sample_times.put((int(msg.k), self.bus_samples[int(msg.k)].t))
+            self.sample_times.put((k, self.bus_samples[k].t))
         self.book.add_sample_time(int(msg.t_ns), int(msg.end_t_ns))
 
     def compose_transitions(self) -> None:
@@ -455,8 +454,9 @@ class Evaluation:
         self.samples = self.run_samples()
         ahead = len(self.transitions.times)
         self.compose_transitions()
-        log_event(self.log, "bound_transitions", samples=len(self.transitions.times), composed_at_end=len(
-            self.transitions.times) - ahead, used=self.transitions.transitions_for(self.samples) is not None)
+        transitions = self.transitions.transitions_for(self.samples)
+        log_event(self.log, "bound_transitions", samples=len(self.transitions.times),
+                  composed_at_end=len(self.transitions.times) - ahead, used=transitions is not None)
         book = self.book
         bus = bus_section(self.rt, book, self.labels, wall_s, [s.t for s in self.samples], self.presence)
         if self.rebuilt is not None:
@@ -466,7 +466,7 @@ class Evaluation:
                  for label in self.labels}
         fixes = {label: book.fixes.get(label, []) for label in self.labels}
         results = write_run(out, self.info, self.world, self.samples, fixes, names, book.truth, bus,
-                            figure_executor=figure_executor, transitions=self.transitions.transitions_for(self.samples))
+                            figure_executor=figure_executor, transitions=transitions)
         self.status_pub.put(self.rt.status_message("done", {"results": str(out / "results.json"),
                                                             "matchers": len(results["matchers"])}))
         self.progress.finish()

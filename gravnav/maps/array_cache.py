@@ -15,6 +15,7 @@ from __future__ import annotations
 import os
 import tempfile
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -52,3 +53,13 @@ def store_array(path: Path, a: np.ndarray, what: str) -> None:
             raise
     except OSError as exc:
         warnings.warn(f"could not write the {what} cache {path}: {exc}", RuntimeWarning, stacklevel=3)
+
+
+def cached_array(path: Path | None, shape: tuple[int, ...], compute: Callable[[], np.ndarray], what: str) -> np.ndarray:
+    """The array stored at ``path``, else ``compute()`` stored there (``path`` None: computed, nothing kept)."""
+    a = load_array(path, shape) if path is not None else None
+    if a is None:
+        a = compute()
+        if path is not None:
+            store_array(path, a, what)
+    return a

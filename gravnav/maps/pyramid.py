@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gravnav.maps.array_cache import load_array, store_array
+from gravnav.maps.array_cache import cached_array
 from gravnav.maps.grid import GravityMap
 from gravnav.maps.suitability import SuitabilityConfig, default_cache_dir, lazy_ndimage
 from gravnav.maps.suitability import suitability as compute_suitability
@@ -105,12 +105,7 @@ def cached_lowpass_map(m: GravityMap, sigma_cells: float, *, cache_dir: Path | s
     ``cache=False`` neither reads nor writes; the values are bit for bit those :func:`lowpass_map` returns.
     """
     path = lowpass_cache_path(m, sigma_cells, cache_dir) if cache else None
-    a = load_array(path, m.shape) if path is not None and path.exists() else None
-    if a is None:
-        a = lowpass_map(m.values, sigma_cells)
-        if path is not None:
-            store_array(path, a, "low-pass")
-    return a
+    return cached_array(path, m.shape, lambda: lowpass_map(m.values, sigma_cells), "low-pass")
 
 
 def lowpass_sequence(z: np.ndarray, sigma_samples: float, *, axis: int = -1) -> np.ndarray:

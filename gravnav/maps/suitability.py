@@ -71,7 +71,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gravnav.maps.array_cache import cache_root, load_array, store_array
+from gravnav.maps.array_cache import cache_root, cached_array
 from gravnav.maps.grid import GravityMap
 
 def lazy_ndimage():
@@ -469,9 +469,5 @@ def suitability(
     """
     config = SuitabilityConfig() if config is None else config
     path = cache_path(m, config, cache_dir) if cache else None
-    a = load_array(path, m.shape) if path is not None and path.exists() else None
-    if a is None:
-        a = suitability_values(m.values, m.dx, m.dy, config)
-        if path is not None:
-            store_array(path, a, "suitability")
+    a = cached_array(path, m.shape, lambda: suitability_values(m.values, m.dx, m.dy, config), "suitability")
     return m.with_values(a, name=f"{m.name}-suitability")
