@@ -29,6 +29,11 @@ particles, no resampling and no path to degenerate: where it agrees with mpf see
 seed, what is left between them and the bound is the bound's (a local, Cramér-Rao
 type bound in a posterior that is multimodal at times), not a Monte Carlo error.
 
+``--update slr`` replaces the linearization at the mean by a statistical linear regression
+of the map over the component's position block (five sigma points, ``kappa = 1``): ``m_bar``,
+``G = Cov(dp, m) P_dp^-1`` in place of ``-grad m``, and the regression's residual variance
+added to ``S_i`` (the map's bend inside the component counted as noise, not ignored).
+
 ``--ramp G`` replaces the map by a plane of ``G`` mGal/km (the truth follows): the model
 is then linear-Gaussian and one component is the exact Kalman filter, so its NEES checks
 the INS and misfit models alone.
@@ -93,9 +98,10 @@ class GaussianSumBank(MarginalizedParticleFilter):
 
     name = "gaussian-sum-diagnostic"
 
-    def __init__(self, config: MpfConfig, maps, rng: np.random.Generator, *, n_max: int = 2000, tau: float = 0.5):
+    def __init__(self, config: MpfConfig, maps, rng: np.random.Generator, *, n_max: int = 2000, tau: float = 0.5,
+                 update: str = "ekf", look_sigma: float = 1.0):
         super().__init__(config, maps, rng)
-        self.n_max, self.tau = int(n_max), float(tau)
+        self.n_max, self.tau, self.update, self.look_sigma = int(n_max), float(tau), update, float(look_sigma)
 
     def _initialize(self, sample, P0_ins, spread: float = 1.0) -> None:
         cfg = self.config
@@ -127,7 +133,25 @@ class GaussianSumBank(MarginalizedParticleFilter):
         cfg = self.config
         n_avg = sample.n_z if sample.n_z else float(sample.dt) * cfg.gravimeter_rate_hz
         R = cfg.gravimeter_sigma_mgal**2 / max(1.0, float(n_avg))
-        m, g = self._map.value_and_gradient(np.asarray(sample.p_ins, dtype=float)[None, :] - X[:, :2])
+        p_ins = np.asarray(sample.p_ins, dtype=float)
+        if self.update == "slr":  # statistical linear regression of m over each component's position block
+            L = np.linalg.cholesky(PP[:, :2, :2] + 1e-6 * np.eye(2))
+            offs = np.concatenate([np.zeros((X.shape[0], 1, 2)), math.sqrt(3.0) * np.swapaxes(L, 1, 2),
+                                   -math.sqrt(3.0) * np.swapaxes(L, 1, 2)], axis=1)  # (K, 5, 2): kappa = 1
+            wts = np.array([1 / 3, 1 / 6, 1 / 6, 1 / 6, 1 / 6])
+            mj = self._map.interp(p_ins[None, None, :] - (X[:, None, :2] + offs))
+            m = mj @ wts
+            dm = mj - m[:, None]
+            cross = np.einsum("j,kj,kjd->kd", wts, dm, offs)  # Cov(dp, m)
+            G = np.linalg.solve(PP[:, :2, :2] + 1e-6 * np.eye(2), cross[..., None])[..., 0]
+            resid = np.maximum(dm * dm @ wts - np.einsum("kd,kd->k", G, cross), 0.0)
+            H = np.zeros(X.shape)
+            H[:, :2] = np.nan_to_num(G)
+            H[:, 2 + self._ie] = 1.0
+            H[:, -1] += 1.0
+            PH = np.einsum("kij,kj->ki", PP, H)
+            return m, PH, np.einsum("ki,ki->k", H, PH) + R + np.nan_to_num(resid)
+        m, g = self._map.value_and_gradient(p_ins[None, :] - X[:, :2])
         H = np.zeros(X.shape)
         H[:, :2] = -np.nan_to_num(g)
         H[:, 2 + self._ie] = 1.0
@@ -138,12 +162,14 @@ class GaussianSumBank(MarginalizedParticleFilter):
     def _split(self, sample) -> None:
         p_ins = np.asarray(sample.p_ins, dtype=float)
         for _ in range(SPLIT_ROUNDS):
-            m, _, S = self._innovation_terms(sample, self._X, self._PP)
+            _, _, S = self._innovation_terms(sample, self._X, self._PP)
+            m = self._map.interp(p_ins - self._X[:, :2])
             lam, vec = np.linalg.eigh(self._PP[:, :2, :2])
             sigma = np.sqrt(np.maximum(lam[:, 1], 0.0))
             step = sigma[:, None] * vec[:, :, 1]
-            bend = 0.5 * np.abs(self._map.interp(p_ins - (self._X[:, :2] + step))
-                                + self._map.interp(p_ins - (self._X[:, :2] - step)) - 2.0 * m)
+            look = self.look_sigma * step
+            bend = 0.5 * np.abs(self._map.interp(p_ins - (self._X[:, :2] + look))
+                                + self._map.interp(p_ins - (self._X[:, :2] - look)) - 2.0 * m)
             bad = np.flatnonzero(np.isfinite(bend) & (bend > self.tau * np.sqrt(S)) & (sigma > SPLIT_MIN_M))
             room = (self.n_max - self._X.shape[0]) // 2
             if bad.size == 0 or room < 1:
@@ -193,13 +219,15 @@ def ramp_world(world, gradient_mgal_per_km: float):
     return dataclasses.replace(world, z=z), plane
 
 
-def run_filter(kind: str, world, maps, samples, p_true, config: MpfConfig, *, n_max: int, tau: float) -> dict:
+def run_filter(kind: str, world, maps, samples, p_true, config: MpfConfig, *, n_max: int, tau: float,
+               update: str = "ekf", look_sigma: float = 1.0) -> dict:
     """One filter over one world's samples: RMSE [m] from the experiment's scoring start, NEES, seconds."""
     from gravnav.experiment.runner import DEFAULT_SCORE_FROM
     from gravnav.scenario.world import matcher_rng
 
     rng = matcher_rng(world.seed, "mpf")
-    matcher = (GaussianSumBank(config, maps, rng, n_max=n_max, tau=tau) if kind == "gsf"
+    matcher = (GaussianSumBank(config, maps, rng, n_max=n_max, tau=tau, update=update, look_sigma=look_sigma)
+               if kind == "gsf"
                else MarginalizedParticleFilter(config, maps, rng))
     t0 = time.perf_counter()
     err, nees = [], []
@@ -228,6 +256,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--particles", type=int, default=5000, help="mpf's particles")
     ap.add_argument("--n-max", type=int, default=2000, help="the Gaussian sum's most components")
     ap.add_argument("--tau", type=float, default=0.5, help="the Gaussian sum's split threshold [sqrt(S)]")
+    ap.add_argument("--update", choices=("ekf", "slr"), default="ekf",
+                    help="the Gaussian sum's measurement update: linearized at the mean, or a statistical linear "
+                         "regression of the map over the component (sigma points)")
+    ap.add_argument("--look", type=float, default=1.0,
+                    help="the Gaussian sum looks for the map's bend this many sigma along a component's major axis")
+    ap.add_argument("--datum-walk", type=float, default=0.0,
+                    help="the filters' datum random walk [mGal per sample] (0: the gm3 world's exact, constant datum)")
+    ap.add_argument("--mpf-option", action="append", default=[], metavar="FIELD=VALUE",
+                    help="an option of mpf's (and the Gaussian sum's) config, e.g. resample_threshold=0.1")
     ap.add_argument("--ramp", type=float, default=0.0, help="replace the map by a plane of this gradient [mGal/km]")
     ap.add_argument("--set", action="append", default=["world.map_error_process=gm3"], metavar="FIELD=VALUE")
     args = ap.parse_args(argv)
@@ -235,8 +272,10 @@ def main(argv: list[str] | None = None) -> int:
     for text in args.set:
         overrides = merge(overrides, parse_override(text))
     config = load_scenario(args.preset, overrides)
-    options = {**config.experiment.matcher_options.get("mpf", {}), "bias_process_sigma_mgal": 0.0,
+    options = {**config.experiment.matcher_options.get("mpf", {}), "bias_process_sigma_mgal": args.datum_walk,
                "n_particles": args.particles}
+    for text in args.mpf_option:
+        options.update(parse_override(text))
     belief = {k: v for k, v in MpfConfig.belief_values(config.navigator_belief()).items() if k not in options}
     mpf_config = MpfConfig(**belief, **options)
     kinds = args.filters.split(",")
@@ -251,7 +290,8 @@ def main(argv: list[str] | None = None) -> int:
             p_true = world.truth_at(np.array([s.t for s in samples]))
             line = [f"seed {seed}:"]
             for kind in kinds:
-                r = run_filter(kind, world, maps, samples, p_true, mpf_config, n_max=args.n_max, tau=args.tau)
+                r = run_filter(kind, world, maps, samples, p_true, mpf_config, n_max=args.n_max, tau=args.tau,
+                               update=args.update, look_sigma=args.look)
                 rows[kind].append(r)
                 line.append(f"{kind} {r['rmse_m']:.0f} m, NEES {r['nees']:.2f} ({r['seconds']:.1f} s)")
             print("  ".join(line), flush=True)
