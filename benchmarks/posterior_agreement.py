@@ -42,6 +42,8 @@ Run by hand (not part of ``make bench-perf``)::
 
     python -m benchmarks.posterior_agreement --seeds 10
     python -m benchmarks.posterior_agreement --seeds 40 --ramp 3 --filters gsf --n-max 1
+    python -m benchmarks.posterior_agreement --seeds 20 --ramp 3 --filters mpf \
+        --mpf-option position_random_walk_m_sqrt_h=116
 """
 
 from __future__ import annotations
@@ -272,8 +274,9 @@ def main(argv: list[str] | None = None) -> int:
     for text in args.set:
         overrides = merge(overrides, parse_override(text))
     config = load_scenario(args.preset, overrides)
+    # the exact model of the gm3 world: no datum walk (unless asked) and no position walk (unless an --mpf-option)
     options = {**config.experiment.matcher_options.get("mpf", {}), "bias_process_sigma_mgal": args.datum_walk,
-               "n_particles": args.particles}
+               "position_random_walk_m_sqrt_h": 0.0, "n_particles": args.particles}
     for text in args.mpf_option:
         options.update(parse_override(text))
     belief = {k: v for k, v in MpfConfig.belief_values(config.navigator_belief()).items() if k not in options}

@@ -105,7 +105,8 @@ def test_in_a_world_that_matches_its_model_it_reaches_the_bound():
 
 def test_new_options_are_validated():
     for bad in ({"likelihood": "cauchy"}, {"student_dof": 0.0}, {"reinit_region": "wide"}, {"lost_fit_ratio": 0.0},
-                {"lost_fit_window": 1}, {"mu_R": -1.0}):
+                {"lost_fit_window": 1}, {"mu_R": -1.0}, {"position_random_walk_m_sqrt_h": -1.0},
+                {"position_random_walk_m_sqrt_h": float("nan")}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             make_config("mpf", bad)
 

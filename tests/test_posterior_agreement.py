@@ -49,7 +49,8 @@ def test_no_split_where_the_map_is_a_plane():
     world, plane = pa.ramp_world(real_world, 3.0)
     samples = world.matching_samples()[:120]
     belief = pa.MpfConfig.belief_values(config.navigator_belief())
-    options = {**config.experiment.matcher_options.get("mpf", {}), "bias_process_sigma_mgal": 0.0}
+    options = {**config.experiment.matcher_options.get("mpf", {}), "bias_process_sigma_mgal": 0.0,
+               "position_random_walk_m_sqrt_h": 0.0}
     cfg = pa.MpfConfig(**{k: v for k, v in belief.items() if k not in options}, **options)
     bank = pa.GaussianSumBank(cfg, plane, np.random.default_rng(0), n_max=50, tau=0.01)
     counts = [(bank.reset(s) if i == 0 else bank.step(s)).diagnostics["n_components"] for i, s in enumerate(samples)]
@@ -60,3 +61,33 @@ def test_no_split_where_the_map_is_a_plane():
               for i, s in enumerate(real_samples)]
     assert max(counts) > 1  # the real map bends: the bank splits (and stays within n_max)
     assert max(counts) <= 50
+
+
+def test_on_a_plane_mpf_collapses_without_the_position_walk_and_keeps_the_exact_spread_with_it():
+    """Path degeneracy (mpf.py's docstring): where one Kalman filter is exact, mpf's cloud shrinks to a quarter of
+    the exact spread by sample 600 of seed 3 (N_eff stays above half); the position random walk keeps it."""
+    import math
+
+    from gravnav.scenario.config import load_scenario
+    from gravnav.scenario.world import build_world, matcher_rng
+
+    config = load_scenario("realistic-alaska", {"world": {"map_error_process": "gm3"}})
+    world, plane = pa.ramp_world(build_world(config, 3), 3.0)
+    samples = world.matching_samples()[:601]
+    belief = pa.MpfConfig.belief_values(config.navigator_belief())
+
+    def config_with(walk):
+        options = {**config.experiment.matcher_options.get("mpf", {}), "bias_process_sigma_mgal": 0.0,
+                   "position_random_walk_m_sqrt_h": walk}
+        return pa.MpfConfig(**{k: v for k, v in belief.items() if k not in options}, **options)
+
+    def spread(matcher):
+        for i, sample in enumerate(samples):
+            fix = matcher.reset(sample) if i == 0 else matcher.step(sample)
+        return math.sqrt(np.trace(fix.covariance))
+
+    exact = spread(pa.GaussianSumBank(config_with(0.0), plane, np.random.default_rng(0), n_max=1))
+    collapsed = spread(pa.MarginalizedParticleFilter(config_with(0.0), plane, matcher_rng(3, "mpf")))
+    kept = spread(pa.MarginalizedParticleFilter(config_with(116.0), plane, matcher_rng(3, "mpf")))
+    assert collapsed < 0.4 * exact  # measured 550 m against 2 312 m
+    assert 0.7 * exact < kept < 1.6 * exact  # measured 2 925 m: the walk's own variance on top

@@ -44,6 +44,16 @@ linear/nonlinear state-space models*, Algorithm 1). Per matching sample k:
    comes from ``P`` through step 1, so this only guards against impoverishment).
 4. *Estimate*: ``p = p_INS - sum_i w_i dp_i`` and the weighted covariance of ``dp``.
 
+Position random walk (``position_random_walk_m_sqrt_h = r``, default 0): the filter adds
+``r^2 Delta t_k / 3600`` [m^2] to ``Q_n``, the position block of its INS process noise, over
+each interval. The INS error model drives ``dp`` only through the velocity and attitude
+errors, so over one interval ``Q_n`` is tiny and each particle's Kalman filter learns the
+INS's constant biases from its own sampled increments ``eta``; resampling then thins the
+ancestries those estimates rest on (path degeneracy: with the exact model on a plane map,
+where one Kalman filter is exact, the cloud collapses to a quarter of the exact spread while
+N_eff stays above half). A small walk keeps the increments from pinning the biases and the
+ancestries diverse (``benchmarks/posterior_agreement.py``; measured in the README).
+
 Physics gate (ALGORITHM.md §5 step 3): a particle whose position moved more than
 ``jump_factor v_max dt`` from its previous one is pulled back (``physics``, default on),
 with ``v_max`` the larger of ``max_speed_kn`` and the INS speed over the interval (a
@@ -161,6 +171,8 @@ class MpfConfig(MatcherConfig):
     bias : {"none", "state"}
         Datum offset: fixed at 0, or estimated (prior ``bias_sigma0_mgal``, random walk
         ``bias_process_sigma_mgal`` per sample).
+    position_random_walk_m_sqrt_h : float
+        Position random walk the filter adds to its INS model [m / sqrt(h)] (module docstring). Default 0.
     resample_threshold : float
         Resample when N_eff < threshold N [-].
     roughening_cells : float
@@ -213,6 +225,7 @@ class MpfConfig(MatcherConfig):
     bias_sigma0_mgal: float | None = None
     bias_prior_mgal: float | None = None
     bias_process_sigma_mgal: float = 0.05
+    position_random_walk_m_sqrt_h: float = 0.0
     resample_threshold: float = 0.5
     roughening_cells: float = 0.0
     physics: bool = True
@@ -262,7 +275,7 @@ class MpfConfig(MatcherConfig):
             v = getattr(self, f)
             need(v is None and f in self.belief_fields or v is not None and math.isfinite(v) and v > 0, f, "> 0")
         need(self.bias_prior_mgal is None or math.isfinite(self.bias_prior_mgal), "bias_prior_mgal", "finite")
-        for f in ("bias_process_sigma_mgal", "roughening_cells", "eta", "mu_R"):
+        for f in ("bias_process_sigma_mgal", "position_random_walk_m_sqrt_h", "roughening_cells", "eta", "mu_R"):
             need(math.isfinite(getattr(self, f)) and getattr(self, f) >= 0, f, ">= 0")
         need(self.bias in ("none", "state"), "bias", "'none' or 'state'")
         need(self.likelihood in ("gaussian", "student"), "likelihood", "'gaussian' or 'student'")
@@ -356,6 +369,8 @@ class MarginalizedParticleFilter(Matcher):
         Q[:_N_INS, :_N_INS] = Qi
         Q[e, e] = Q_e
         Q[-1, -1] = cfg.bias_process_sigma_mgal**2 if cfg.bias == "state" else 0.0
+        if cfg.position_random_walk_m_sqrt_h > 0:  # the position random walk (module docstring)
+            Q[:2, :2] += np.eye(2) * cfg.position_random_walk_m_sqrt_h**2 * max(float(sample.dt), 0.0) / 3600.0
         return A, _sym(Q)
 
     def _time_update(self, sample: MatchingSample) -> int:
