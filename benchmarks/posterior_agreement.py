@@ -145,21 +145,17 @@ class GaussianSumBank(MarginalizedParticleFilter):
             m = mj @ wts
             dm = mj - m[:, None]
             cross = np.einsum("j,kj,kjd->kd", wts, dm, offs)  # Cov(dp, m)
-            G = np.linalg.solve(PP[:, :2, :2] + 1e-6 * np.eye(2), cross[..., None])[..., 0]
-            resid = np.maximum(dm * dm @ wts - np.einsum("kd,kd->k", G, cross), 0.0)
-            H = np.zeros(X.shape)
-            H[:, :2] = np.nan_to_num(G)
-            H[:, 2 + self._ie] = 1.0
-            H[:, -1] += 1.0
-            PH = np.einsum("kij,kj->ki", PP, H)
-            return m, PH, np.einsum("ki,ki->k", H, PH) + R + np.nan_to_num(resid)
-        m, g = self._map.value_and_gradient(p_ins[None, :] - X[:, :2])
+            dm_ddp = np.linalg.solve(PP[:, :2, :2] + 1e-6 * np.eye(2), cross[..., None])[..., 0]
+            unexplained = np.nan_to_num(np.maximum(dm * dm @ wts - np.einsum("kd,kd->k", dm_ddp, cross), 0.0))
+        else:  # linearized at the mean: m(p_INS - dp) has the gradient -grad m in dp
+            m, g = self._map.value_and_gradient(p_ins[None, :] - X[:, :2])
+            dm_ddp, unexplained = -g, 0.0
         H = np.zeros(X.shape)
-        H[:, :2] = -np.nan_to_num(g)
+        H[:, :2] = np.nan_to_num(dm_ddp)
         H[:, 2 + self._ie] = 1.0
         H[:, -1] += 1.0
         PH = np.einsum("kij,kj->ki", PP, H)
-        return m, PH, np.einsum("ki,ki->k", H, PH) + R
+        return m, PH, np.einsum("ki,ki->k", H, PH) + R + unexplained
 
     def _split(self, sample) -> None:
         p_ins = np.asarray(sample.p_ins, dtype=float)

@@ -30,7 +30,7 @@ def test_a_split_keeps_the_mean_and_the_covariance_of_the_component():
     assert np.all(np.einsum("ki,kij,kj->k", vec[:, :, 1], Ps[:, :2, :2], vec[:, :, 1]) < lam[:, 1])
 
 
-def test_on_a_plane_the_sum_keeps_one_component_and_mpf_agrees_with_it(capsys):
+def test_on_a_plane_mpf_agrees_with_the_exact_kalman_filter(capsys):
     rc = pa.main(["--seeds", "1", "--ramp", "3", "--filters", "gsf,mpf", "--particles", "5000"])
     assert rc == 0
     out = capsys.readouterr().out
@@ -40,7 +40,7 @@ def test_on_a_plane_the_sum_keeps_one_component_and_mpf_agrees_with_it(capsys):
     assert 0.7 < rmse["mpf"] / rmse["gsf"] < 1.4, out
 
 
-def test_no_split_where_the_map_is_a_plane():
+def test_no_split_where_the_map_is_a_plane_and_splits_within_n_max_where_it_bends():
     from gravnav.scenario.config import load_scenario
     from gravnav.scenario.world import build_world
 
