@@ -38,12 +38,21 @@ added to ``S_i`` (the map's bend inside the component counted as noise, not igno
 is then linear-Gaussian and one component is the exact Kalman filter, so its NEES checks
 the INS and misfit models alone.
 
+``--bound`` also prints the world's exact bound (:func:`world_bounds`) and the same bound with the
+misfit's covariance taken along the track and over the 2-D positions (does a track that comes back
+near itself gain from the shared misfit?), and each filter's ratio to the exact one. With
+``--set world.map_error_sigma_mgal=S --set belief.map_error_sigma_mgal=S`` it scans the misfit's
+size (README, "Where the bound stops being tight").
+
 Run by hand (not part of ``make bench-perf``)::
 
     python -m benchmarks.posterior_agreement --seeds 10
     python -m benchmarks.posterior_agreement --seeds 40 --ramp 3 --filters gsf --n-max 1
     python -m benchmarks.posterior_agreement --seeds 20 --ramp 3 --filters mpf \
         --mpf-option position_random_walk_m_sqrt_h=116
+    python -m benchmarks.posterior_agreement --seeds 10 --filters mpf --bound \
+        --mpf-option position_random_walk_m_sqrt_h=116 --set world.map_error_sigma_mgal=3.1 \
+        --set belief.map_error_sigma_mgal=3.1
 """
 
 from __future__ import annotations
@@ -217,6 +226,25 @@ def ramp_world(world, gradient_mgal_per_km: float):
     return dataclasses.replace(world, z=z), plane
 
 
+def world_bounds(world, samples) -> dict:
+    """The exact bound of ``world`` over its scored samples, and the same bound with the misfit's covariance
+    taken along the track and over the 2-D positions (where a track comes back near itself) [m]."""
+    from gravnav.experiment.bound import accuracy_bounds, bound_inputs, noise_model, sample_misfit, world_misfit_kernel
+    from gravnav.experiment.runner import DEFAULT_SCORE_FROM
+    from gravnav.pcrlb_correlated import along_track_covariance, field_covariance_at, pcrlb_correlated_misfit
+
+    exact = accuracy_bounds(world, samples, score_from=DEFAULT_SCORE_FROM)["pcrlb_gaussian_rmse_m"]
+    p_true, grad, trans, dist = bound_inputs(world, samples)
+    noise = noise_model(world, sample_misfit(world, samples, p_true, dist))
+    shape = (noise["sigma_map"], noise["corr_1e_m"], world_misfit_kernel(world))
+    out = {"exact_m": exact}
+    for name, C in (("along_track_m", along_track_covariance(dist, *shape)), ("field_2d_m", field_covariance_at(p_true, *shape))):
+        out[name] = pcrlb_correlated_misfit(trans, grad, C, sigma_v_mgal=noise["sigma_v"],
+                                            bias_sigma_mgal=noise["datum_sigma"],
+                                            match_start=DEFAULT_SCORE_FROM).pcrlb_rmse_m
+    return out
+
+
 def run_filter(kind: str, world, maps, samples, p_true, config: MpfConfig, *, n_max: int, tau: float,
                update: str = "ekf", look_sigma: float = 1.0) -> dict:
     """One filter over one world's samples: RMSE [m] from the experiment's scoring start, NEES, seconds."""
@@ -265,6 +293,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="an option of mpf's (and the Gaussian sum's) config, e.g. resample_threshold=0.1")
     ap.add_argument("--ramp", type=float, default=0.0, help="replace the map by a plane of this gradient [mGal/km]")
     ap.add_argument("--set", action="append", default=["world.map_error_process=gm3"], metavar="FIELD=VALUE")
+    ap.add_argument("--bound", action="store_true",
+                    help="also the world's exact bound, and the same with the misfit along track and over 2-D positions")
     args = ap.parse_args(argv)
     overrides: dict = {}
     for text in args.set:
@@ -279,6 +309,7 @@ def main(argv: list[str] | None = None) -> int:
     mpf_config = MpfConfig(**belief, **options)
     kinds = args.filters.split(",")
     rows: dict[str, list[dict]] = {k: [] for k in kinds}
+    bounds: list[dict] = []
     with threadpool_limits(1):
         for seed in range(args.seed0, args.seed0 + args.seeds):
             world = build_world(config, seed)
@@ -288,6 +319,9 @@ def main(argv: list[str] | None = None) -> int:
             samples = world.matching_samples()
             p_true = world.truth_at(np.array([s.t for s in samples]))
             line = [f"seed {seed}:"]
+            if args.bound:
+                bounds.append(world_bounds(world, samples))
+                line.append("bound {exact_m:.0f} m (along track {along_track_m:.0f}, 2-D {field_2d_m:.0f})".format(**bounds[-1]))
             for kind in kinds:
                 r = run_filter(kind, world, maps, samples, p_true, mpf_config, n_max=args.n_max, tau=args.tau,
                                update=args.update, look_sigma=args.look)
@@ -300,6 +334,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{kind}: RMSE {rmse['mean']:.0f} [{rmse['ci95_low']:.0f}, {rmse['ci95_high']:.0f}] m, mean NEES "
               f"{nees['mean']:.2f} [{nees['ci95_low']:.2f}, {nees['ci95_high']:.2f}], median seed's NEES median "
               f"{np.median([r['nees_median'] for r in rows[kind]]):.2f} ({len(rows[kind])} seeds)")
+    if bounds:
+        b = {key: math.sqrt(np.mean([x[key] ** 2 for x in bounds])) for key in bounds[0]}
+        ratios = "; ".join(f"{kind} / bound {monte_carlo_summary([r['rmse_m'] for r in rows[kind]])['mean'] / b['exact_m']:.2f}"
+                           for kind in kinds)
+        print(f"bound: {b['exact_m']:.0f} m (misfit along track {b['along_track_m']:.0f} m, over the 2-D positions "
+              f"{b['field_2d_m']:.0f} m); {ratios}")
     return 0
 
 

@@ -91,3 +91,23 @@ def test_on_a_plane_mpf_collapses_without_the_position_walk_and_keeps_the_exact_
     kept = spread(pa.MarginalizedParticleFilter(config_with(116.0), plane, matcher_rng(3, "mpf")))
     assert collapsed < 0.4 * exact  # measured 550 m against 2 312 m
     assert 0.7 * exact < kept < 1.6 * exact  # measured 2 925 m: the walk's own variance on top
+
+
+def test_the_bound_with_the_misfit_along_track_is_the_worlds_and_on_a_straight_track_equals_the_2d_one():
+    from gravnav.scenario.config import load_scenario
+    from gravnav.scenario.world import build_world
+
+    straight = {"world": {"map_error_process": "gm3"},
+                "trajectory": {"kind": "waypoints", "duration_h": 3, "waypoints_m": [[0.0, 0.0], [30000.0, 0.0]]}}
+    world = build_world(load_scenario("strong", straight), 0)
+    b = pa.world_bounds(world, world.matching_samples())
+    # the gm3 world's misfit is a process along the track: its exact bound is the along-track one, to rounding
+    assert np.isclose(b["exact_m"], b["along_track_m"], rtol=1e-9), b
+    # a straight track never comes back: the distances along it are the 2-D distances
+    assert np.isclose(b["field_2d_m"], b["along_track_m"], rtol=1e-6), b
+    assert 0 < b["exact_m"] < 5000, b
+    # a lawnmower comes back within a correlation length (3-km legs, 5-km misfit): the 2-D misfit is worth a little
+    # more there (measured: 373 against 380 m)
+    world = build_world(load_scenario("paper-sim", {"world": {"map_error_process": "gm3"}, "trajectory": {"duration_h": 3}}), 0)
+    mower = pa.world_bounds(world, world.matching_samples())
+    assert mower["field_2d_m"] < mower["along_track_m"], mower
