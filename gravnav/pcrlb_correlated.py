@@ -41,7 +41,8 @@ true track, conditional on it), which the Markov stand-ins only approximate.
 Markov models do; :func:`field_covariance_at` builds it from the 2-D positions
 (a track that comes back near an earlier point meets the same error there), and
 :func:`grid_field_covariance_at` is the simulated error exactly: drawn at the grid's
-nodes and read bilinearly between them.
+nodes and read between them as the truth field is (bilinearly, or bicubically with
+``world.truth_method = "bicubic"``).
 """
 
 from __future__ import annotations
@@ -170,24 +171,27 @@ def pcrlb_correlated_misfit(
                        match_start=_start(match_start, K))
 
 
-def grid_field_covariance_at(grid, positions, sigma_mgal: float, length_m: float, kernel: str = "gaussian") -> np.ndarray:
-    """``C_e`` [mGal^2] of a field drawn at the nodes of ``grid`` and read bilinearly at ``positions`` [m].
+def grid_field_covariance_at(grid, positions, sigma_mgal: float, length_m: float, kernel: str = "gaussian",
+                             method: str = "bilinear") -> np.ndarray:
+    """``C_e`` [mGal^2] of a field drawn at the nodes of ``grid`` and read with ``method`` at ``positions`` [m].
 
     The simulated map error lives on the reference grid's nodes (``Cov = sigma^2 rho(|c_a - c_b|)``
-    between nodes ``c``) and is read like the map, bilinearly: ``e(p) = sum_a w_a(p) e(c_a)``
-    over the four corners, so ``C_e[i, j] = sum_{a, b} w_a(p_i) w_b(p_j) Cov(c_a, c_b)``. Between
-    nodes the read field is piecewise bilinear, rougher than the nodes' smooth correlation
-    at lags below a cell; this is its covariance exactly. Shape (K, K).
+    between nodes ``c``) and is read as the truth is, ``e(p) = sum_a w_a(p) e(c_a)`` over the
+    read's stencil (:meth:`gravnav.maps.grid.GravityMap.stencil`: four corners bilinear, the
+    4 x 4 Catmull-Rom stencil bicubic), so ``C_e = W C_nodes W^T`` with ``W`` the (K x nodes)
+    weights. Between nodes a bilinear read is piecewise bilinear, rougher than the nodes'
+    smooth correlation at lags below a cell; this is its covariance exactly. Shape (K, K).
     """
-    x, y, w, inside = grid.bilinear_stencil(np.asarray(positions, dtype=float))
+    k, w, inside = grid.stencil(np.asarray(positions, dtype=float), method)
     if not np.all(inside):
         raise ValueError("every position must lie on the grid")
-    C = np.zeros((x.shape[0], x.shape[0]))
-    for a in range(4):
-        for b in range(4):
-            d = np.hypot(x[:, None, a] - x[None, :, b], y[:, None, a] - y[None, :, b])
-            C += (w[:, None, a] * w[None, :, b]) * correlation(kernel, d, length_m)
-    return float(sigma_mgal) ** 2 * C
+    nodes, col = np.unique(k, return_inverse=True)
+    W = np.zeros((k.shape[0], nodes.size))
+    np.add.at(W, (np.repeat(np.arange(k.shape[0]), k.shape[1]), col.reshape(-1)), w.reshape(-1))
+    iy, ix = np.divmod(nodes, grid.shape[1])
+    x, y = grid.x0 + ix * grid.dx, grid.y0 + iy * grid.dy
+    C_nodes = correlation(kernel, np.hypot(x[:, None] - x[None, :], y[:, None] - y[None, :]), length_m)
+    return float(sigma_mgal) ** 2 * (W @ C_nodes @ W.T)
 
 
 def _prior_pass(ins: IntervalTransitions, P0: np.ndarray, g: np.ndarray, valid: np.ndarray):

@@ -40,6 +40,14 @@ def runtime(ep: str, service: str) -> ServiceRuntime:
     return ServiceRuntime(service, config=zenoh_config("client", connect=[ep]), run_id=RUN, handle_signals=False)
 
 
+def report(*reporters: ProgressReporter) -> None:
+    """Each reporter's first report, once the source's progress subscriber has reached its session (a report put
+    before that is lost; the services' heartbeat sends again, these tests send once)."""
+    for r in reporters:
+        assert r.pub.wait_for_subscribers(10.0)
+        r.send()
+
+
 class Source:
     """A source publishing epoch k (t = k s) in a thread, on credit: ``published`` is how far it got.
 
@@ -65,7 +73,7 @@ def test_the_source_runs_at_most_the_window_ahead_and_a_consumer_that_goes_leave
     with runtime(bus, "simulator") as src, runtime(bus, "matcher-a") as a, runtime(bus, "matcher-b") as b:
         credits = Credits(src, RUN, window=W, stall_s=30.0)
         ra, rb = ProgressReporter(a, RUN, every_epochs=1), ProgressReporter(b, RUN, every_epochs=1)
-        ra.send(), rb.send()
+        report(ra, rb)
         assert credits.join(["matcher-a", "matcher-b"], timeout_s=5.0) == []
         source = Source(credits)
         source.thread.start()
@@ -97,7 +105,7 @@ def test_a_newcomer_gates_once_its_progress_reaches_the_window(bus):
     with runtime(bus, "simulator") as src, runtime(bus, "matcher-a") as a:
         credits = Credits(src, RUN, window=W, stall_s=30.0)
         ra = ProgressReporter(a, RUN, every_epochs=1)
-        ra.send()
+        report(ra)
         credits.join(["matcher-a"], timeout_s=5.0)
         source = Source(credits)
         source.thread.start()
@@ -105,6 +113,7 @@ def test_a_newcomer_gates_once_its_progress_reaches_the_window(bus):
         assert wait_until(lambda: source.published == 50 + W, 5.0)
         with runtime(bus, "matcher-late") as late:  # a restarted matcher: far behind, it must not hold the stream
             rl = ProgressReporter(late, RUN, every_epochs=1)
+            assert rl.pub.wait_for_subscribers(10.0)
             rl.handled(3, 2 * NS)
             rl.send()
             ra.handled(101, 100 * NS)
@@ -130,7 +139,7 @@ def test_a_sample_consumer_with_every_sample_published_never_holds_the_stream(bu
     with runtime(bus, "simulator") as src, runtime(bus, "matcher-a") as a, runtime(bus, "recorder") as r:
         credits = Credits(src, RUN, window=W, stall_s=30.0)
         ra, rr = ProgressReporter(a, RUN, every_epochs=1), ProgressReporter(r, RUN, every_epochs=1)
-        ra.send(), rr.send()
+        report(ra, rr)
         credits.join(["matcher-a", "recorder"], timeout_s=5.0)
         rr.handled(5 * W + 1, 5 * W * NS)  # the recorder has handled epochs 0 .. 5 W
         source = Source(credits, sample_every=3 * W)
@@ -161,7 +170,7 @@ def test_a_consumer_that_holds_the_stream_past_the_stall_limit_leaves(bus):
     with runtime(bus, "simulator") as src, runtime(bus, "recorder") as rec:
         credits = Credits(src, RUN, window=W, stall_s=0.5)
         rr = ProgressReporter(rec, RUN, every_epochs=1)
-        rr.send()
+        report(rr)
         credits.join(["recorder"], timeout_s=5.0)
         source = Source(credits)
         t0 = time.monotonic()
@@ -180,6 +189,6 @@ def test_progress_keys_carry_the_service_name(bus):
         got = []
         w.subscribe(keys.progress_all(RUN), lambda data, key: got.append(key), raw=True)
         time.sleep(0.2)
-        ProgressReporter(x, RUN).send()
+        report(ProgressReporter(x, RUN))
         assert wait_until(lambda: got, 5.0)
         assert got == [keys.progress(RUN, "matcher-x", x.instance)]

@@ -152,14 +152,17 @@ def test_the_bilinear_fast_path_gives_the_reference_bits():
     assert np.isnan(got_m).any() and np.isfinite(got_m).any()
 
 
-def test_the_bilinear_stencil_reproduces_interp():
-    """sum(w * m[nodes]) is the bilinear value; the nodes are grid nodes around the point."""
+@pytest.mark.parametrize("method", ["bilinear", "bicubic"])
+def test_the_stencil_reproduces_interp_to_the_grid_edges(method):
+    """sum(w * m.flat[k]) is the read value everywhere on the grid, the bicubic ring beyond the edge included."""
     rng = np.random.default_rng(5)
     m = GravityMap(rng.normal(size=(5, 6)), x0=-100.0, y0=50.0, dx=200.0, dy=150.0)
-    p = np.column_stack([rng.uniform(-100.0, 900.0, 40), rng.uniform(50.0, 650.0, 40)])
-    x, y, w, inside = m.bilinear_stencil(p)
-    assert inside.all() and np.allclose(w.sum(axis=-1), 1.0) and (w >= 0).all()
-    cols = np.rint((x - m.x0) / m.dx).astype(int)
-    rows = np.rint((y - m.y0) / m.dy).astype(int)
-    np.testing.assert_allclose((w * m.values[rows, cols]).sum(axis=-1), m.interp(p, "bilinear"), rtol=1e-12)
-    assert not m.bilinear_stencil(np.array([[-500.0, 0.0]]))[3][0]
+    p = np.column_stack([rng.uniform(-100.0, 900.0, 200), rng.uniform(50.0, 650.0, 200)])
+    p = np.vstack([p, [[-100.0, 50.0], [900.0, 650.0], [-100.0, 650.0], [850.0, 60.0], [-90.0, 640.0]]])  # corners
+    k, w, inside = m.stencil(p, method)
+    assert inside.all() and np.allclose(w.sum(axis=-1), 1.0)
+    if method == "bilinear":
+        assert (w >= 0).all() and k.shape == (len(p), 4)
+    np.testing.assert_allclose((w * m.values.reshape(-1)[k]).sum(axis=-1), m.interp(p, method), rtol=1e-12,
+                               atol=1e-12)
+    assert not m.stencil(np.array([[-500.0, 0.0]]), method)[2][0]

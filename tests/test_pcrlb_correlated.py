@@ -86,3 +86,18 @@ def test_arguments_are_checked(tiny_setup):  # noqa: F811
         pcrlb_correlated_misfit(ins, g, np.eye(3), sigma_v_mgal=0.1)
     with pytest.raises(ValueError, match="sigma_v_mgal"):
         pcrlb_correlated_misfit(ins, g, np.eye(len(s)), sigma_v_mgal=0.0)
+
+
+@pytest.mark.parametrize("method", ["bilinear", "bicubic"])
+def test_the_field_covariance_is_that_of_the_read_operator(method):
+    """C_e = R C_nodes R^T with R the read of each node's unit field at the points (edges and corners included)."""
+    grid = GravityMap(np.zeros((6, 7)), x0=0.0, y0=0.0, dx=1000.0, dy=800.0)
+    rng = np.random.default_rng(4)
+    pts = np.vstack([np.column_stack([rng.uniform(0.0, 6000.0, 30), rng.uniform(0.0, 4000.0, 30)]),
+                     [[0.0, 0.0], [6000.0, 4000.0], [50.0, 3990.0], [5990.0, 10.0]]])
+    xy = np.stack(np.meshgrid(grid.x, grid.y), axis=-1).reshape(-1, 2)
+    unit = np.eye(len(xy))
+    R = np.column_stack([grid.with_values(u.reshape(grid.shape)).interp(pts, method) for u in unit])
+    expected = R @ field_covariance_at(xy, 2.0, 3000.0) @ R.T
+    np.testing.assert_allclose(grid_field_covariance_at(grid, pts, 2.0, 3000.0, method=method), expected,
+                               rtol=1e-10, atol=1e-10)

@@ -118,3 +118,26 @@ def test_a_world_without_its_sensors_has_the_same_maps_truth_and_track(paper_sho
     np.testing.assert_array_equal(bare.trajectory.t, full.trajectory.t)
     with pytest.raises(ValueError, match="without its sensors"):
         bare.matching_samples()
+
+
+def test_the_truth_can_be_read_smoothly_while_the_matchers_read_bilinearly(paper_short):
+    """world.truth_method: the gravimeter reads the same truth values another way, with the same noise; the bound
+    linearizes that reading; "map" is the map's method."""
+    from gravnav.configio import merge
+    from gravnav.experiment.bound import bound_inputs
+
+    as_map = build_world(paper_short, 2)
+    explicit = build_world(load_scenario("paper-sim", merge(SHORT, {"world": {"truth_method": "bilinear"}})), 2)
+    smooth = build_world(load_scenario("paper-sim", merge(SHORT, {"world": {"truth_method": "bicubic"}})), 2)
+    np.testing.assert_array_equal(as_map.z, explicit.z)
+    assert smooth.reference.method == "bilinear" and smooth.truth.method == "bicubic"
+    np.testing.assert_array_equal(smooth.truth.values, as_map.truth.values)
+    p = smooth.trajectory.p
+    difference = smooth.truth.interp(p) - as_map.truth.interp(p)
+    assert np.abs(difference).max() > 0.01  # mGal: the two readings differ between the nodes
+    np.testing.assert_allclose(smooth.z - as_map.z, difference, atol=1e-9)
+    samples = smooth.matching_samples()
+    p_true, grad, _, _ = bound_inputs(smooth, samples)
+    np.testing.assert_array_equal(grad, smooth.reference.gradient(p_true, "bicubic"))
+    with pytest.raises(ConfigError, match="world.truth_method"):
+        load_scenario("paper-sim", {"world": {"truth_method": "spline"}})

@@ -30,7 +30,8 @@ the first-order "bound". Neither is the exact bound of a Gaussian-correlated fie
 The *Gaussian* full-state bound (``pcrlb_gaussian_rmse_m``) needs no stand-in: it
 conditions on the misfit's own covariance (:mod:`gravnav.pcrlb_correlated`). For
 simulated gravity that is the simulated error exactly: Gaussian-correlated between
-the reference grid's nodes, read bilinearly (``grid_field_covariance_at``), over the
+the reference grid's nodes, read as the truth is (``grid_field_covariance_at``; bilinear unless
+``world.truth_method`` says otherwise), over the
 2-D true positions, with a constant datum; it is the bound of the world as simulated,
 and lower than both Markov stand-ins (measured, 10 seeds: paper-sim 445 / 349 / 253 m
 first-order / smooth / Gaussian). For a cruise it takes the estimated sigma and 1/e
@@ -121,7 +122,7 @@ def gaussian_misfit_covariance(world, p_true: np.ndarray, noise: dict, dist: np.
             raise ValueError("gaussian_misfit_covariance: a misfit along the track needs the distances (dist)")
         return along_track_covariance(dist, sigma, length, kernel)
     if noise["source"] == "truth" and np.all(world.reference.contains(p_true)):
-        return grid_field_covariance_at(world.reference, p_true, sigma, length)
+        return grid_field_covariance_at(world.reference, p_true, sigma, length, method=_truth_reading(world))
     return field_covariance_at(p_true, sigma, length)
 
 
@@ -182,7 +183,7 @@ def bound_inputs(world, samples: list[MatchingSample], transitions: IntervalTran
     p_true : ndarray, shape (K, 2)
         True positions [m].
     grad : ndarray, shape (K, 2)
-        Reference-map gradient there [mGal/m].
+        Reference-map gradient there, read as the truth is (``world.truth_method``) [mGal/m].
     trans : IntervalTransitions
         The simulator's INS error model composed over each interval along the true headings.
     dist : ndarray, shape (K,)
@@ -199,7 +200,14 @@ def bound_inputs(world, samples: list[MatchingSample], transitions: IntervalTran
     else:
         model = InsErrorModel(cfg.ins, latitude_of(world.reference))
         trans = ins_interval_transitions(model, interval_headings(traj.heading, idx), traj.dt)
-    return p_true, world.reference.gradient(p_true), trans, along_track_distance(traj.p)[idx]
+    return p_true, world.reference.gradient(p_true, _truth_reading(world)), trans, along_track_distance(traj.p)[idx]
+
+
+def _truth_reading(world) -> str:
+    """The interpolation the bound linearizes: the simulated truth's (``world.truth_method``), the map's on a cruise."""
+    from gravnav.scenario.world import truth_interpolation
+
+    return world.reference.method if world.config.gravimeter.source == "track" else truth_interpolation(world.config)
 
 
 def accuracy_bounds(world, samples: list[MatchingSample], *, score_from: int, per_sample: bool = False,
@@ -240,7 +248,7 @@ def accuracy_bounds(world, samples: list[MatchingSample], *, score_from: int, pe
     q = np.array([s.Q_step for s in samples])
     rw = pcrlb_random_walk_2d(grad, q, samples[0].P_ins + 1e-6 * np.eye(2), float(np.hypot(sigma_v, sigma_map)),
                               match_start=score_from)
-    g_track = world.reference.gradient(traj.p)
+    g_track = world.reference.gradient(traj.p, _truth_reading(world))
     out = {
         "pcrlb_rmse_m": _scored_rmse(full, scored, score_from),
         "pcrlb_smooth_rmse_m": _scored_rmse(smooth, scored, score_from),

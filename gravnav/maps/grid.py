@@ -60,6 +60,16 @@ def _keys_weights(t: np.ndarray):
     return w, dw
 
 
+def _ring_terms(r: np.ndarray, n: int):
+    """Node ``r`` along an axis of ``n`` nodes (``-1 <= r <= n``) as two real ones: itself, or the padded
+    ring's linear extrapolation ``2 v[0] - v[1]`` (``r = -1``) and ``2 v[n-1] - v[n-2]`` (``r = n``)."""
+    lo, hi = r < 0, r > n - 1
+    idx = np.stack([np.where(lo, 0, np.where(hi, n - 1, r)), np.where(lo, 1, np.where(hi, n - 2, r))], axis=-1)
+    edge = lo | hi
+    coef = np.stack([np.where(edge, 2.0, 1.0), np.where(edge, -1.0, 0.0)], axis=-1)
+    return idx, coef
+
+
 @dataclass(frozen=True, eq=False)
 class GravityMap:
     """A gravity anomaly grid in the local metric frame.
@@ -182,24 +192,40 @@ class GravityMap:
         k = i * nx + j
         return flat.take(k), flat.take(k + 1), flat.take(k + nx), flat.take(k + (nx + 1))
 
-    def bilinear_stencil(self, p):
-        """The four nodes a bilinear read of ``p[..., 2]`` [m] combines, and their weights.
+    def stencil(self, p, method: Method | None = None):
+        """The nodes a read of ``p[..., 2]`` [m] combines and their weights, for either method.
+
+        A read is linear in the node values: ``value = sum(w * values.flat[k])``. The bicubic
+        read's 4 x 4 stencil reaches one ring beyond the grid, whose nodes are linear
+        extrapolations (``2 v[0] - v[1]`` per axis, their product at the corners), so each of
+        its 16 nodes is written as up to four real ones.
 
         Returns
         -------
-        x, y : ndarray, shape (..., 4)
-            Node coordinates [m], in the order ``(i, j), (i, j+1), (i+1, j), (i+1, j+1)``.
-        w : ndarray, shape (..., 4)
-            Weights (summing to 1): ``value = sum(w * m[nodes])``.
+        k : ndarray of int, shape (..., S)
+            Flat node indices (``S = 4`` bilinear, 64 bicubic; repeated indices add).
+        w : ndarray, shape (..., S)
+            Weights (summing to 1).
         inside : ndarray of bool, shape (...)
             Where ``p`` lies on the grid (elsewhere the stencil is that of node (0, 0)).
         """
-        i, j, tx, ty, inside = self._cells(p)
-        di, dj = np.array([0, 0, 1, 1]), np.array([0, 1, 0, 1])
-        x = self.x0 + (j[..., None] + dj) * self.dx
-        y = self.y0 + (i[..., None] + di) * self.dy
-        w = np.stack([(1 - tx) * (1 - ty), tx * (1 - ty), (1 - tx) * ty, tx * ty], axis=-1)
-        return x, y, w, inside
+        method = method or self.method
+        i, j, u, v, inside = self._cells(p)
+        ny, nx = self.shape
+        if method == "bilinear":
+            di, dj = np.array([0, 0, 1, 1]), np.array([0, 1, 0, 1])
+            w = np.stack([(1 - u) * (1 - v), u * (1 - v), (1 - u) * v, u * v], axis=-1)
+            return (i[..., None] + di) * nx + j[..., None] + dj, w, inside
+        if method != "bicubic":
+            raise ValueError(f"unknown interpolation method {method!r}")
+        (wu, _), (wv, _) = _keys_weights(u), _keys_weights(v)
+        r_idx, r_coef = _ring_terms(i[..., None] + np.arange(-1, 3), ny)  # (..., 4, 2)
+        c_idx, c_coef = _ring_terms(j[..., None] + np.arange(-1, 3), nx)
+        wr, wc = wv[..., :, None] * r_coef, wu[..., :, None] * c_coef
+        k = r_idx[..., :, :, None, None] * nx + c_idx[..., None, None, :, :]
+        w = wr[..., :, :, None, None] * wc[..., None, None, :, :]
+        shape = k.shape[:-4] + (64,)
+        return k.reshape(shape), w.reshape(shape), inside
 
     def value_and_gradient(self, p, method: Method | None = None):
         """Anomaly [mGal] and gradient ``[dm/dx, dm/dy]`` [mGal/m] at ``p[..., 2]`` [m].

@@ -127,12 +127,22 @@ class WorldConfig:
         times sqrt(2)); the truth field is then the map plus the datum, and the bound of
         that world is the filter's exact one (its efficiency without model mismatch). Not a
         field: a track that crosses itself meets two unrelated errors.
+    truth_method : {"map", "bilinear", "bicubic"}
+        How the truth field is read between the grid's nodes. ``"map"`` (default): as the
+        matchers read their map (``map.method``). Read bilinearly, the truth's gradient jumps
+        at every node line of the grid: a mark in the measured sequence that a real, smooth
+        field does not have, which the matchers' bilinear map shares and the bound credits
+        (measured on realistic-alaska: its exact bound 252 m bilinear, 397 m bicubic).
+        ``"bicubic"`` reads the truth smoothly whatever the matchers do; the bound then
+        linearizes the truth's own reading, so the difference between the two readings is
+        a misfit the matchers meet and the bound does not count.
     """
 
     map_error_sigma_mgal: float = 1.0
     map_error_correlation_m: float = 5000.0
     datum_offset_mgal: float = 0.0
     map_error_process: str = "field"
+    truth_method: str = "map"
 
     @property
     def map_error_one_over_e_m(self) -> float:
@@ -144,6 +154,8 @@ class WorldConfig:
         if self.map_error_process not in ("field", *MAP_ERROR_MODELS):
             raise ConfigError(f"world.map_error_process: must be 'field' or one of {', '.join(MAP_ERROR_MODELS)}, "
                               f"got {self.map_error_process!r}")
+        if self.truth_method not in ("map", "bilinear", "bicubic"):
+            raise ConfigError(f"world.truth_method: must be 'map', 'bilinear' or 'bicubic', got {self.truth_method!r}")
         if self.map_error_sigma_mgal < 0:
             raise ConfigError("world.map_error_sigma_mgal: must be >= 0")
         if self.map_error_correlation_m <= 0:

@@ -227,7 +227,8 @@ def build_world(config: ScenarioConfig, seed: int, *, sensors: bool = True) -> W
     w = config.world
     measured = config.gravimeter.source == "track"
     along_track = not measured and w.map_error_process != "field"
-    make_truth = functools.partial(_truth_field, w, ref, ss_map, measured=measured, along_track=along_track)
+    make_truth = functools.partial(_truth_field, w, ref, ss_map, measured=measured, along_track=along_track,
+                                   method=truth_interpolation(config))
     if not sensors:
         return World(config=config, seed=int(seed), maps=maps, make_truth=make_truth, trajectory=traj, ins=None, z=None,
                      track=track)
@@ -248,17 +249,28 @@ def build_world(config: ScenarioConfig, seed: int, *, sensors: bool = True) -> W
     return world
 
 
+def truth_interpolation(config) -> str:
+    """How the simulated truth field is read between the grid's nodes: ``world.truth_method``, or the map's method."""
+    method = config.world.truth_method
+    return config.map.method if method == "map" else method
+
+
 def _truth_field(w, ref: GravityMap, ss_map: np.random.SeedSequence, *, measured: bool,
-                 along_track: bool) -> GravityMap:
-    """The field the gravimeter measures (``World.truth``), from the world config ``w`` and the map-error seed."""
+                 along_track: bool, method: str) -> GravityMap:
+    """The field the gravimeter measures (``World.truth``), from the world config ``w`` and the map-error seed,
+    read with ``method`` between the nodes."""
     if measured:
         return ref
     if along_track:  # the diagnostic world: the misfit is a Markov process along the true track
-        return ref.with_values(ref.values + float(w.datum_offset_mgal), name=f"{ref.name}-truth")
-    return synthetic.truth_field(
-        ref,
-        np.random.default_rng(ss_map),
-        error_sigma_mgal=w.map_error_sigma_mgal,
-        correlation_m=w.map_error_correlation_m,
-        datum_offset_mgal=w.datum_offset_mgal,
-    )
+        truth = ref.with_values(ref.values + float(w.datum_offset_mgal), name=f"{ref.name}-truth")
+    else:
+        truth = synthetic.truth_field(
+            ref,
+            np.random.default_rng(ss_map),
+            error_sigma_mgal=w.map_error_sigma_mgal,
+            correlation_m=w.map_error_correlation_m,
+            datum_offset_mgal=w.datum_offset_mgal,
+        )
+    if truth.method == method:
+        return truth
+    return GravityMap(truth.values, truth.x0, truth.y0, truth.dx, truth.dy, truth.frame, truth.name, method)
