@@ -135,6 +135,21 @@ def test_score_run_without_a_grid_mask_is_unchanged():
     assert row["scored_fixes"] == 2 and row["off_grid_rmse_m"] is None
 
 
+def test_a_cruise_bound_reads_the_grid_smoothly_while_the_matchers_read_it_bilinearly():
+    """The ship measured a smooth field: the estimated misfit and the bound's gradient come from a bicubic read."""
+    from gravnav.experiment.bound import bound_inputs, sample_misfit
+
+    world = build_world(resolve_cruise(load_scenario("cruise-dme28", {"trajectory": {"track_slice": [345, 420]},
+                                                                      "belief": {"calibration_h": 0.0}})), 0)
+    assert world.reference.method == "bilinear"  # what the matchers read
+    samples = world.matching_samples()
+    p_true, grad, _, dist = bound_inputs(world, samples)
+    np.testing.assert_array_equal(grad, world.reference.gradient(p_true, "bicubic"))
+    r = np.array([s.z for s in samples]) - world.reference.interp(p_true, "bicubic")
+    assert sample_misfit(world, samples, p_true, dist) == estimate_misfit(r, dist, label="estimated")
+    assert not np.allclose(grad, world.reference.gradient(p_true, "bilinear"))
+
+
 # ------------------------------------------------------------------ realistic
 @pytest.mark.parametrize("name", ["realistic-alaska", "realistic-tasman"])
 def test_realistic_preset_builds_and_is_deterministic_per_seed(name):

@@ -10,7 +10,12 @@ a matching sample carries.
 
 Measured gravity (a real cruise): the truth of the misfit is unknown, so its model is
 *estimated* from the run's matching samples (:mod:`gravnav.misfit`): the residuals
-``z_k - m(p_true,k)`` along the GPS track, datum removed. The bound then has a
+``z_k - m(p_true,k)`` along the GPS track, datum removed, with the grid read
+bicubically: the ship measured a smooth field, and a bilinear read's gradient, which
+jumps at every node line, would credit the bound with marks the data cannot hold
+(measured: ship_03's Gaussian bound 1 389 m read bilinearly, 3 712 m bicubically;
+in a simulated world with a bilinear truth that information is real, and there the
+bound reads as the truth does). The bound then has a
 Gauss-Markov misfit state with the estimated correlated sigma ``sigma sqrt(c)`` and
 e-folding length ``ell``, the white remainder ``sigma sqrt(1 - c)`` (at least
 :data:`MIN_WHITE_MGAL`) as measurement noise, and a datum state with prior standard
@@ -79,8 +84,9 @@ MIN_WHITE_MGAL = 0.1
 
 
 def sample_misfit(world, samples: list[MatchingSample], p_true: np.ndarray, dist: np.ndarray) -> MisfitModel | None:
-    """The misfit model of the matching samples' gravity against the map at the true positions (None: too few)."""
-    r = np.array([s.z for s in samples], dtype=float) - world.reference.interp(p_true)
+    """The misfit model of the matching samples' gravity against the map at the true positions, read as the
+    bound reads it (None: too few)."""
+    r = np.array([s.z for s in samples], dtype=float) - world.reference.interp(p_true, _truth_reading(world))
     if np.count_nonzero(np.isfinite(r)) < 3:
         return None
     return estimate_misfit(r, dist, label="estimated")
@@ -204,10 +210,12 @@ def bound_inputs(world, samples: list[MatchingSample], transitions: IntervalTran
 
 
 def _truth_reading(world) -> str:
-    """The interpolation the bound linearizes: the simulated truth's (``world.truth_method``), the map's on a cruise."""
+    """The interpolation the bound reads the grid with: the simulated truth's (``world.truth_method``), and
+    bicubic on a cruise, whose measured field is smooth (a bilinear read's gradient jumps at the node lines,
+    information the ship's gravity does not hold; README, "Where the bound stops being tight")."""
     from gravnav.scenario.world import truth_interpolation
 
-    return world.reference.method if world.config.gravimeter.source == "track" else truth_interpolation(world.config)
+    return "bicubic" if world.config.gravimeter.source == "track" else truth_interpolation(world.config)
 
 
 def accuracy_bounds(world, samples: list[MatchingSample], *, score_from: int, per_sample: bool = False,
