@@ -63,6 +63,7 @@ from services.runtime.presence import Presence, follow
 from services.runtime.sample_feed import library_sample
 from services.runtime.scoring import latency_ms, outages, write_run
 from services.runtime.service import REJECTIONS, ServiceRuntime, exit_process
+from services.runtime.time_set import TimeSet
 from services.runtime.zenoh_config import add_zenoh_args, zenoh_config_from_args
 
 
@@ -237,7 +238,7 @@ class Evaluation:
         self.token_sub = None
         self.progress = ProgressReporter(rt, run)  # flow control: the truth handled so far
         self.truth_seen = [0, -1]  # truth messages handled, t_ns of the newest one
-        self.truth_times: set[int] = set()  # every truth time handled: one that comes twice counts once
+        self.truth_times = TimeSet()  # every truth time handled: one that comes twice counts once
         self.rebuilt: dict | None = None
         self.wake = threading.Event()
         from gravnav.experiment.bound import SampleTransitions
@@ -270,7 +271,7 @@ class Evaluation:
         with self.book.lock:
             new = k not in self.bus_samples
             if new:
-                self.bus_samples[k] = library_sample(msg, k)
+                self.bus_samples[k] = library_sample(msg, k, full_state=False)  # what scoring and the bound use
         if new:
             self.sample_times.put((k, self.bus_samples[k].t))
         self.book.add_sample_time(int(msg.t_ns), int(msg.end_t_ns))

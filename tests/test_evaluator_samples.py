@@ -68,8 +68,10 @@ def test_the_source_samples_are_the_offline_ones_bit_for_bit(world):
     assert len(got) == len(offline) == len(msgs)
     for a, b in zip(got, offline):
         assert a.k == b.k and a.t == b.t and a.z == b.z and a.n_z == b.n_z and a.dt == b.dt and a.speed == b.speed
-        for name in ("p_ins", "delta_s", "P_ins", "Q_step", "Phi_ins", "Q_ins", "P_ins_full"):
+        for name in ("p_ins", "delta_s", "P_ins", "Q_step"):
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+        # the whole INS error state's matrices (3.5 KB a sample) are not kept: scoring and the bound use none
+        assert a.Phi_ins is None and a.Q_ins is None and a.P_ins_full is None
     assert ev.world.ins is None  # the sensors were never simulated
 
 

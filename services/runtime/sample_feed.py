@@ -29,6 +29,8 @@ every raw epoch: :func:`library_sample` gives back, bit for bit, the
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from gravnav.conventions import ns_to_s
@@ -38,23 +40,25 @@ from messages.types import Sample
 STILL_M = 1e-6
 
 
-def library_sample(msg: Sample, k: int):
-    """The library's :class:`~gravnav.sampling.MatchingSample` of a bus sample, with library index ``k``."""
+def library_sample(msg: Sample, k: int, *, full_state: bool = True):
+    """The library's :class:`~gravnav.sampling.MatchingSample` of a bus sample, with library index ``k``.
+
+    ``full_state=False`` leaves out the whole INS error state's matrices (``Phi_ins``, ``Q_ins``,
+    ``P_ins_full``: 3.5 KB a sample), which scoring and the bound do not use."""
     from gravnav.sampling import MatchingSample
 
-    return MatchingSample(
+    sample = MatchingSample(
         k=int(k), t=ns_to_s(msg.t_ns), p_ins=np.array(msg.ins_position, dtype=float),
         delta_s=np.array(msg.ins_displacement, dtype=float), P_ins=np.array(msg.ins_covariance, dtype=float),
         Q_step=np.array(msg.ins_increment_covariance, dtype=float), z=float(msg.anomaly_mgal),
         speed=float(msg.speed_m_s), dt=float(msg.dt_s), Phi_ins=np.array(msg.ins_transition, dtype=float),
         Q_ins=np.array(msg.ins_process_noise, dtype=float), P_ins_full=np.array(msg.ins_error_covariance, dtype=float),
         n_z=int(msg.n_readings))
+    return sample if full_state else dataclasses.replace(sample, Phi_ins=None, Q_ins=None, P_ins_full=None)
 
 
 def first_sample(sample, match_interval_s: float):
     """``sample`` as the first of a matcher's stream: no displacement, identity transition, zero increments."""
-    import dataclasses
-
     n = sample.Phi_ins.shape[0]
     return dataclasses.replace(sample, k=0, delta_s=np.zeros(2), Q_step=np.zeros((2, 2)), dt=float(match_interval_s),
                                Phi_ins=np.eye(n), Q_ins=np.zeros((n, n)))
@@ -62,8 +66,6 @@ def first_sample(sample, match_interval_s: float):
 
 def bridged_sample(prev, sample, belief):
     """``sample`` with its motion and INS error model taken from ``prev``'s tag (samples in between were lost)."""
-    import dataclasses
-
     from gravnav.world.ins import InsCovariancePropagator
 
     delta_s = np.asarray(sample.p_ins, dtype=float) - np.asarray(prev.p_ins, dtype=float)
