@@ -192,6 +192,14 @@ class GravityMap:
         k = i * nx + j
         return flat.take(k), flat.take(k + 1), flat.take(k + nx), flat.take(k + (nx + 1))
 
+    def _stencil_rows(self, i, j) -> list[np.ndarray]:
+        """The bicubic stencil of cells ``(i, j)`` as four rows of the padded grid, each ``(..., 4)``
+        (row ``r`` is grid row ``i - 1 + r``, columns ``j - 1 .. j + 2``; one flat ``take`` each)."""
+        nxp = self._padded.shape[1]
+        flat = self._padded.reshape(-1)
+        base = (i * nxp + j)[..., None] + np.arange(4)
+        return [flat.take(base + r * nxp) for r in range(4)]
+
     def stencil(self, p, method: Method | None = None):
         """The nodes a read of ``p[..., 2]`` [m] combines and their weights, for either method.
 
@@ -247,14 +255,12 @@ class GravityMap:
         elif method == "bicubic":
             wu, dwu = _keys_weights(u)
             wv, dwv = _keys_weights(v)
-            off = np.arange(4)
-            # padded index of stencil row r is i + r (since original i-1 -> padded i)
-            rows = (i[..., None] + off)[..., :, None]
-            cols = (j[..., None] + off)[..., None, :]
-            st = self._padded[rows, cols]  # (..., 4, 4)
-            m = np.einsum("...r,...rc,...c->...", wv, st, wu)
-            gx = np.einsum("...r,...rc,...c->...", wv, st, dwu) / self.dx
-            gy = np.einsum("...r,...rc,...c->...", dwv, st, wu) / self.dy
+            rows = self._stencil_rows(i, j)
+            col = sum(wv[..., r, None] * rows[r] for r in range(4))  # (..., 4): the stencil's columns, rows weighted
+            dcol = sum(dwv[..., r, None] * rows[r] for r in range(4))
+            m = (col * wu).sum(-1)
+            gx = (col * dwu).sum(-1) / self.dx
+            gy = (dcol * wu).sum(-1) / self.dy
         else:
             raise ValueError(f"unknown interpolation method {method!r}")
         outside = ~inside
@@ -273,7 +279,14 @@ class GravityMap:
             a = 1 - u
             m = (1 - v) * (a * m00 + u * m01) + v * (a * m10 + u * m11)
             return np.where(inside, m, np.nan)
-        return self.value_and_gradient(p, method)[0]
+        if method != "bicubic":
+            raise ValueError(f"unknown interpolation method {method!r}")
+        i, j, u, v, inside = self._cells(p)
+        wu, _ = _keys_weights(u)
+        wv, _ = _keys_weights(v)
+        rows = self._stencil_rows(i, j)
+        m = (sum(wv[..., r, None] * rows[r] for r in range(4)) * wu).sum(-1)
+        return np.where(inside, m, np.nan)
 
     def gradient(self, p, method: Method | None = None) -> np.ndarray:
         """Gradient ``[dm/dx, dm/dy]`` [mGal/m] at ``p[..., 2]`` [m]."""
