@@ -255,9 +255,8 @@ class Evaluation:
         before = self.truth_seen[0]
         for t_ns, position in epochs:
             with self.book.lock:
-                if t_ns in self.truth_times:
+                if not self.truth_times.add(t_ns):
                     continue
-                self.truth_times.add(t_ns)
             for f in self.book.add_truth(t_ns, position):
                 self.to_publish.put(f)
             self.truth_seen[:] = (len(self.truth_times), max(t_ns, self.truth_seen[1]))

@@ -13,7 +13,7 @@ def test_membership_and_length_across_merges_duplicates_and_disorder(monkeypatch
     seen, ts = set(), TimeSet()
     for t in stamps + stamps[:30]:  # then thirty again: a resend counts once
         assert (t in ts) == (t in seen)
-        ts.add(t)
+        assert ts.add(t) == (t not in seen)
         seen.add(t)
         assert len(ts) == len(seen)
     assert all(t in ts for t in stamps)

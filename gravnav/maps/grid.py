@@ -192,13 +192,24 @@ class GravityMap:
         k = i * nx + j
         return flat.take(k), flat.take(k + 1), flat.take(k + nx), flat.take(k + (nx + 1))
 
-    def _stencil_rows(self, i, j) -> list[np.ndarray]:
-        """The bicubic stencil of cells ``(i, j)`` as four rows of the padded grid, each ``(..., 4)``
-        (row ``r`` is grid row ``i - 1 + r``, columns ``j - 1 .. j + 2``; one flat ``take`` each)."""
+    def _bicubic(self, i, j, u, v, *, gradient: bool):
+        """Bicubic value (and, with ``gradient``, ``dm/dx``, ``dm/dy``) in cells ``(i, j)`` at fractions ``(u, v)``.
+
+        The 4 x 4 stencil is taken as four rows of the padded grid (row ``r`` is grid row
+        ``i - 1 + r``, columns ``j - 1 .. j + 2``; one flat ``take`` each), weighted by rows,
+        then by columns."""
         nxp = self._padded.shape[1]
         flat = self._padded.reshape(-1)
         base = (i * nxp + j)[..., None] + np.arange(4)
-        return [flat.take(base + r * nxp) for r in range(4)]
+        rows = [flat.take(base + r * nxp) for r in range(4)]
+        wu, dwu = _keys_weights(u)
+        wv, dwv = _keys_weights(v)
+        col = sum(wv[..., r, None] * rows[r] for r in range(4))  # (..., 4): the stencil's columns, rows weighted
+        m = (col * wu).sum(-1)
+        if not gradient:
+            return m, None, None
+        dcol = sum(dwv[..., r, None] * rows[r] for r in range(4))
+        return m, (col * dwu).sum(-1) / self.dx, (dcol * wu).sum(-1) / self.dy
 
     def stencil(self, p, method: Method | None = None):
         """The nodes a read of ``p[..., 2]`` [m] combines and their weights, for either method.
@@ -253,14 +264,7 @@ class GravityMap:
             gx = (b * (m01 - m00) + v * (m11 - m10)) / self.dx
             gy = (a * (m10 - m00) + u * (m11 - m01)) / self.dy
         elif method == "bicubic":
-            wu, dwu = _keys_weights(u)
-            wv, dwv = _keys_weights(v)
-            rows = self._stencil_rows(i, j)
-            col = sum(wv[..., r, None] * rows[r] for r in range(4))  # (..., 4): the stencil's columns, rows weighted
-            dcol = sum(dwv[..., r, None] * rows[r] for r in range(4))
-            m = (col * wu).sum(-1)
-            gx = (col * dwu).sum(-1) / self.dx
-            gy = (dcol * wu).sum(-1) / self.dy
+            m, gx, gy = self._bicubic(i, j, u, v, gradient=True)
         else:
             raise ValueError(f"unknown interpolation method {method!r}")
         outside = ~inside
@@ -282,11 +286,7 @@ class GravityMap:
         if method != "bicubic":
             raise ValueError(f"unknown interpolation method {method!r}")
         i, j, u, v, inside = self._cells(p)
-        wu, _ = _keys_weights(u)
-        wv, _ = _keys_weights(v)
-        rows = self._stencil_rows(i, j)
-        m = (sum(wv[..., r, None] * rows[r] for r in range(4)) * wu).sum(-1)
-        return np.where(inside, m, np.nan)
+        return np.where(inside, self._bicubic(i, j, u, v, gradient=False)[0], np.nan)
 
     def gradient(self, p, method: Method | None = None) -> np.ndarray:
         """Gradient ``[dm/dx, dm/dy]`` [mGal/m] at ``p[..., 2]`` [m]."""

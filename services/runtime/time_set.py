@@ -17,7 +17,7 @@ MERGE_EVERY = 4096
 
 
 class TimeSet:
-    """``add`` / ``in`` / ``len`` over integer time stamps [ns]."""
+    """``add`` (True when new) / ``in`` / ``len`` over integer time stamps [ns]."""
 
     def __init__(self) -> None:
         self._sorted = np.empty(0, dtype=np.int64)
@@ -32,15 +32,16 @@ class TimeSet:
         i = int(np.searchsorted(self._sorted, t_ns))
         return i < self._sorted.size and int(self._sorted[i]) == t_ns
 
-    def add(self, t_ns: int) -> None:
-        """Add ``t_ns``; one already in the set changes nothing."""
+    def add(self, t_ns: int) -> bool:
+        """Add ``t_ns``: True if it is new; one already in the set changes nothing (False)."""
         if t_ns in self:
-            return
+            return False
         self._recent.add(int(t_ns))
         if len(self._recent) >= MERGE_EVERY:
             self._sorted = np.union1d(self._sorted, np.fromiter(self._recent, dtype=np.int64, count=len(self._recent)))
             self._last_sorted = int(self._sorted[-1])
             self._recent.clear()
+        return True
 
     def __len__(self) -> int:
         return self._sorted.size + len(self._recent)
