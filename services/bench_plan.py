@@ -99,6 +99,11 @@ class BenchPlan:
     lease_s: float | None = BENCH_LEASE_S
     restart_policy: RestartPolicy = field(default_factory=RestartPolicy)
 
+    @property
+    def realtime(self) -> float:
+        """The source's pace (its ``--realtime``; 0: unpaced)."""
+        return float(self.source[self.source.index("--realtime") + 1]) if "--realtime" in self.source else 0.0
+
     def zenoh_config_file(self, child: str, service: str | None = None) -> Path | None:
         """The file of :attr:`zenoh_configs` for ``child`` (then ``service``, then ``client``), or None."""
         if self.zenoh_configs is None:

@@ -75,6 +75,8 @@ REBUILD_FLUSH_WAIT_S = 2.0
 #: always goes out. One message per fix was 3 367 of the 8-h bench's 12 000 messages, each encoded here and
 #: decoded by the router's two subscribers.
 METRICS_EVERY_S = 0.1
+#: With ``--warm-up-first``, wait at most this long for the figure worker's warm-up before announcing ready [s].
+FIGURE_WARM_UP_TIMEOUT_S = 30.0
 #: What a matcher's ``done`` status reports that goes into ``bus.matchers.<label>``.
 MATCHER_REPORTS = ("epochs_missing", "samples_skipped", "input_stale_events", "input_stale_s", "nonfinite_fixes",
                    "fixes_resent",
@@ -489,6 +491,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-figure-process", dest="figure_process", action="store_false", default=True,
                    help="draw every figure in this process (default: the suitability figure in a second "
                         "process, started and warmed up while the run goes)")
+    p.add_argument("--warm-up-first", action="store_true",
+                   help="import what the results need and warm the figure worker before announcing ready (paced "
+                        "runs: nothing of it beside the matchers' first samples; default: while the run goes)")
     p.add_argument("--id", dest="instance", default=None)
     p.add_argument("--log-level", default="INFO")
     add_zenoh_args(p)
@@ -510,6 +515,23 @@ def warm_up_scoring() -> None:
     warm_up(None)
 
 
+def warm_up_before_ready(stack: contextlib.ExitStack, map_config, figure_process: bool,
+                         log: logging.Logger) -> FigureProcess | None:
+    """The end's imports and the figure worker's warm-up, done before the evaluator announces itself ready.
+
+    For a paced run (``--warm-up-first``): beside the stream, the 0.5 s of imports
+    and the worker's 0.5 s of CPU (measured) fell on the matchers' first samples,
+    whose gravity-to-fix latency then was 20-40 ms against ~5 ms later. Returns the
+    figure worker (None without one).
+    """
+    t0 = time.perf_counter()
+    figures = stack.enter_context(FigureProcess(map_config)) if figure_process else None
+    warm_up_scoring()
+    warm = figures.wait_warm(FIGURE_WARM_UP_TIMEOUT_S) if figures is not None else False
+    log_event(log, "warmed_up", ms=round((time.perf_counter() - t0) * 1e3, 1), figure_worker=warm)
+    return figures
+
+
 def main(argv: list[str] | None = None) -> int:
     from gravnav.scenario.world import build_world
     from services.runtime.run_context import fetch_run_info, run_clock_of, scenario_from_run_info
@@ -524,11 +546,15 @@ def main(argv: list[str] | None = None) -> int:
         config = scenario_from_run_info(info)
         rt.run_clock = run_clock_of(info)
         evaluation = Evaluation(rt, args.run, info, labels, build_world(config, info.seed, sensors=False), log)
-        evaluation.start()
         with contextlib.ExitStack() as stack:
-            figures = stack.enter_context(FigureProcess(config.map)) if args.figure_process else None
-            # beside the main thread, whose progress reports the source's first epochs wait for
-            threading.Thread(target=warm_up_scoring, name="warm-up", daemon=True).start()
+            if args.warm_up_first:  # paced: none of it beside the matchers' first samples
+                figures = warm_up_before_ready(stack, config.map, args.figure_process, log)
+                evaluation.start()
+            else:
+                evaluation.start()
+                figures = stack.enter_context(FigureProcess(config.map)) if args.figure_process else None
+                # beside the main thread, whose progress reports the source's first epochs wait for
+                threading.Thread(target=warm_up_scoring, name="warm-up", daemon=True).start()
             if args.session:
                 evaluation.rebuild(Path(args.session), REBUILD_FLUSH_WAIT_S)
             t_start = time.monotonic()

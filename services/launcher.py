@@ -150,8 +150,9 @@ class Bench:
         # a fixed instance id: restarted, the source is still the run's declared one (services.runtime.resume)
         self.spawn(source, source, self._module(p.source[0], [*run, *p.source[1:], "--id", f"{source}-{p.run_id}", *z]))
         session = ["--session", str(p.out / "session.mcap")]  # restarted, the evaluator rebuilds from the recording
+        warm = ["--warm-up-first"] if p.realtime > 0 else []  # paced: nothing of it beside the first samples
         self.spawn("evaluator", "evaluator", self._module("services.evaluator", [*run, "--out", str(p.out), *session,
-                                                                               "--matchers", ",".join(self.all_labels), *z]))
+                                                                               "--matchers", ",".join(self.all_labels), *warm, *z]))
         foxglove = ["--foxglove"] if p.foxglove else []
         self.spawn("recorder", "recorder", self._module("services.recorder", [*run, "--out", str(p.out / "session.mcap"), *foxglove, *z]))
         ckpt = ["--checkpoint-dir", str(p.out / "checkpoints")] if p.checkpoints else []
@@ -327,7 +328,7 @@ class Bench:
             "ready_s": round(times["ready_s"], 2),
             "stream_s": round(times["stream_s"], 2),
             "router": self.endpoint,
-            "realtime": float(p.source[p.source.index("--realtime") + 1]) if "--realtime" in p.source else 0.0,
+            "realtime": p.realtime,
             "session_mcap": str(p.out / "session.mcap"),
             "session_segments": [str(s) for s in session_segments(p.out / "session.mcap")]
             if (p.out / "session.mcap").is_file() else [],

@@ -105,3 +105,23 @@ def test_a_bad_argument_from_the_shell_is_one_line_and_exit_code_2(tmp_path):
         lines = proc.stderr.strip().splitlines()
         assert proc.returncode == 2 and len(lines) == 1 and field in lines[0], proc.stderr
         assert proc.stdout == "" and not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("realtime, warm", [(0.0, False), (120.0, True)])
+def test_a_paced_bench_has_its_evaluator_warm_up_before_it_is_ready(tmp_path, monkeypatch, realtime, warm):
+    # paced, the evaluator's imports and its figure worker's warm-up (~1 s of CPU, measured) fell on the
+    # matchers' first samples; unpaced they overlap the stream, where they cost the wall nothing extra
+    from services.bench_plan import simulated_plan
+    from services.launcher import Bench
+
+    plan = simulated_plan("strong", out=tmp_path, matchers=["ins"], realtime=realtime, router="tcp/127.0.0.1:9")
+    assert plan.realtime == realtime
+    bench = Bench(plan)
+    import types
+
+    nothing = types.SimpleNamespace(pid=0)
+    monkeypatch.setattr(Bench, "_popen", staticmethod(lambda child, mode: setattr(child, "proc", nothing)))
+    bench.start()
+    argv = {c.name: c.argv for c in bench.children}
+    assert ("--warm-up-first" in argv["evaluator"]) is warm
+    assert "--warm-up-first" not in argv["matcher-ins"]

@@ -35,6 +35,8 @@ SYSTEMD_DIR = ROOT / "deploy" / "systemd"
 CONFIGS = sorted(ZENOH_DIR.glob("*.json5"))
 UNITS = sorted(SYSTEMD_DIR.glob("*.service"))
 TEST_NET_1 = ipaddress.ip_network("192.0.2.0/24")
+#: zenoh's switch that sends payloads over ~3 KB between sessions of one host through shared memory.
+SHM_OPTIMIZATION = "transport/shared_memory/transport_optimization/enabled"
 #: The mode each config file is for.
 MODE_OF = {"router": "router", "router-lan": "router", "peer": "peer", "client": "client"}
 
@@ -69,6 +71,7 @@ def test_config_parses_with_multicast_off_and_explicit_addresses(path):
     conf = zenoh.Config.from_file(str(path))  # zenoh rejects unknown keys and bad types
     assert json.loads(conf.get_json("mode")) == MODE_OF[path.stem]
     assert conf.get_json("scouting/multicast/enabled") == "false"
+    assert conf.get_json(SHM_OPTIMIZATION) == "false"  # as the command-line default (services.runtime.zenoh_config)
     eps = endpoints(conf, "listen") + endpoints(conf, "connect")
     for ep in eps:
         assert ep.startswith("tcp/"), ep
@@ -89,6 +92,18 @@ def test_one_host_router_listens_on_loopback_7447_and_lan_router_on_a_placeholde
     assert host_of(lan) in TEST_NET_1 and lan.endswith(":7447")
     text = (ZENOH_DIR / "router-lan.json5").read_text()
     assert "PLACEHOLDER" in text and "TEST-NET-1" in text
+
+
+def test_command_line_sessions_send_samples_over_tcp_not_shared_memory(tmp_path):
+    # measured: through zenoh's shared memory the first two 4-KB messages from one session to another took
+    # 10-20 ms (its pool's setup), the paced bench's first two samples 20-40 ms late at every matcher
+    assert zenoh.Config().get_json(SHM_OPTIMIZATION) == "true"  # zenoh's own default
+    for mode in ("peer", "client", "router"):
+        assert zenoh_config(mode, connect=["tcp/127.0.0.1:7447"]).get_json(SHM_OPTIMIZATION) == "false"
+    own = tmp_path / "own.json5"
+    own.write_text('{ mode: "client", scouting: { multicast: { enabled: false } } }')
+    # a config file of the user's keeps what it says (here: zenoh's default)
+    assert zenoh_config("client", config_file=own).get_json(SHM_OPTIMIZATION) == "true"
 
 
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)

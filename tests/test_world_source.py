@@ -22,3 +22,36 @@ def test_ahead_raises_the_producers_error_after_what_it_produced():
         for item in ahead(broken(), chunk=2):
             got.append(item)
     assert got == [0, 1, 2, 3, 4]
+
+
+def test_ahead_says_when_every_item_is_formed_and_a_stop_ends_the_wait():
+    import threading
+
+    gate = threading.Event()
+
+    def slow():
+        yield 1
+        gate.wait(5.0)
+        yield 2
+
+    stream = ahead(slow(), chunk=1)
+    stop = threading.Event()
+    stop.set()
+    assert not stream.wait_formed(stop, poll_s=0.01)  # not formed yet, and told to stop: gives up
+    assert not stream.formed.is_set()
+    gate.set()
+    assert stream.wait_formed(threading.Event(), poll_s=0.01)
+    assert list(stream) == [1, 2]  # waiting consumed nothing
+
+
+def test_ahead_is_formed_after_a_failure_too():
+    import threading
+
+    def broken():
+        yield 1
+        raise ValueError("gone")
+
+    stream = ahead(broken())
+    assert stream.wait_formed(threading.Event(), poll_s=0.01)
+    with pytest.raises(ValueError, match="gone"):
+        list(stream)

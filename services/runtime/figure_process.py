@@ -46,6 +46,17 @@ class FigureProcess:
             self.close()
         return self
 
+    def wait_warm(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` [s] for the worker's warm-up; False when it failed, died or is not done."""
+        if self.warm is None:
+            return False
+        try:
+            self.warm.result(timeout=timeout_s)
+        except Exception as exc:  # noqa: BLE001 - a worker that failed costs only time: the figures go in-process
+            _log.warning("figure worker not warmed up (%s)", type(exc).__name__)
+            return False
+        return True
+
     def close(self) -> None:
         """Stop the worker: what it drew is on disk, whatever it still does is not waited for (terminated).
 

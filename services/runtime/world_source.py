@@ -17,6 +17,10 @@ INS model and interval) from the raw epochs as published, so a matcher in any
 language consumes the run's matching samples instead of re-implementing the rule
 (ALGORITHM.md §1), and its fixes are scored on the same samples as the built-in ones.
 
+Paced, the source forms its whole stream before it announces itself ready
+(:meth:`Ahead.wait_formed`), so none of that work falls on the matchers' first
+samples; unpaced, it forms the stream while the run starts and streams.
+
 Restarted mid-run (the bench restarts a source that died), it resumes the stream
 after the epoch its slowest consumer reported (``services.runtime.resume``).
 """
@@ -26,6 +30,7 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
 from typing import Iterable, Iterator
 
 import numpy as np
@@ -61,42 +66,67 @@ def world_epochs(world) -> Iterator[tuple[dict, dict, dict]]:
         )
 
 
-def ahead(items: Iterable, chunk: int = AHEAD_CHUNK) -> Iterator:
+class Ahead:
     """``items`` in order, produced by a thread of their own from now on, ahead of the consumer.
 
     The source forms its stream (payloads, the sampler's samples) while it waits for
     ``start``, so the stream itself only stamps, encodes and puts. An exception in
-    the producer is raised to the consumer.
+    the producer is raised to the consumer, after what came before it.
+    :meth:`wait_formed` waits until the producer has formed them all: a paced
+    source waits for it before it announces itself ready, so the forming (0.4-0.5 s
+    of CPU for an 8-h run, measured) does not compete with the matchers' first
+    samples (their latency is the paced run's figure).
     """
-    chunks: queue.Queue = queue.Queue()
-    end = object()
 
-    def produce() -> None:
+    def __init__(self, items: Iterable, chunk: int = AHEAD_CHUNK):
+        self._chunks: queue.Queue = queue.Queue()
+        self._end = object()
+        self.formed = threading.Event()
+        self._it = self._consume()
+        threading.Thread(target=self._produce, args=(items, chunk), name="stream-ahead", daemon=True).start()
+
+    def _produce(self, items: Iterable, chunk: int) -> None:
         batch = []
         try:
             for item in items:
                 batch.append(item)
                 if len(batch) >= chunk:
-                    chunks.put(batch)
+                    self._chunks.put(batch)
                     batch = []
-            chunks.put(batch)
-            chunks.put(end)
+            self._chunks.put(batch)
+            self._chunks.put(self._end)
         except BaseException as exc:  # handed to the consumer, after what came before it
-            chunks.put(batch)
-            chunks.put(exc)
+            self._chunks.put(batch)
+            self._chunks.put(exc)
+        finally:
+            self.formed.set()
 
-    threading.Thread(target=produce, name="stream-ahead", daemon=True).start()
-
-    def consume() -> Iterator:
+    def _consume(self) -> Iterator:
         while True:
-            batch = chunks.get()
-            if batch is end:
+            batch = self._chunks.get()
+            if batch is self._end:
                 return
             if isinstance(batch, BaseException):
                 raise batch
             yield from batch
 
-    return consume()
+    def __iter__(self) -> "Ahead":
+        return self
+
+    def __next__(self):
+        return next(self._it)
+
+    def wait_formed(self, stop: threading.Event, poll_s: float = 0.1) -> bool:
+        """Block until every item is formed (or the producer failed); False when ``stop`` was set first."""
+        while not self.formed.wait(poll_s):
+            if stop.is_set():
+                return False
+        return True
+
+
+def ahead(items: Iterable, chunk: int = AHEAD_CHUNK) -> Ahead:
+    """:class:`Ahead` of ``items``: produced by a thread of their own from now on."""
+    return Ahead(items, chunk)
 
 
 def sample_fields(sample, end_t_ns: int) -> dict:
@@ -148,6 +178,11 @@ def serve_world(rt: ServiceRuntime, run: str, config, seed: int, matchers: list[
     status_pub = rt.publisher(keys.status(run, rt.service))
     listener = ControlListener(rt, run)
     stream = ahead(world_messages(world))  # formed while the run gets ready
+    if realtime > 0:  # paced: formed before it is ready, not beside the matchers' first samples
+        t0 = time.perf_counter()
+        if not stream.wait_formed(rt.stop_requested):
+            return 0
+        log_event(log, "stream_formed", ms=round((time.perf_counter() - t0) * 1e3, 1))
     resume = start_or_resume(rt, listener, credits, autostart=autostart, gate=realtime == 0, log=log)
     if resume is False:
         return 0

@@ -5,6 +5,10 @@
 :func:`zenoh_config` turns them into a ``zenoh.Config``. Network defaults stay on
 the loopback: a peer or router given no ``--listen`` (and no config file) listens
 on ``tcp/127.0.0.1:0`` / ``tcp/127.0.0.1:7447`` instead of zenoh's all-interfaces default.
+Without a config file, payloads go over TCP even between sessions of one host
+(zenoh's shared-memory transport optimization off): through shared memory the
+first two messages over ~3 KB from one session to another took 10-20 ms
+(measured), and a matching sample is 4 KB. The files in ``deploy/zenoh`` say the same.
 """
 
 from __future__ import annotations
@@ -104,6 +108,12 @@ def zenoh_config(
     elif config_file is None and mode in DEFAULT_LISTEN:
         conf.insert_json5("listen/endpoints", json.dumps([DEFAULT_LISTEN[mode]]))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
+    if config_file is None:  # a config file keeps zenoh's own default (on)
+        # zenoh moves payloads over ~3 KB (a matching sample is 4 KB) through shared memory between local
+        # sessions; the first two such messages from one session to another then took 10-20 ms (the pool's
+        # setup, measured: peer to peer and through a router alike), the paced run's first two samples
+        # 20-40 ms late at every matcher. Over loopback TCP a 4 KB message takes ~0.3 ms.
+        conf.insert_json5("transport/shared_memory/transport_optimization/enabled", "false")
     if mode == "router" and not multicast:
         # nothing to scout for: without this a router's open waits zenoh's scouting delay
         # (500 ms: measured 501-502 ms against 1-2 ms) before the router reports ready
