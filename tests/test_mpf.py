@@ -143,6 +143,27 @@ def test_on_a_real_cruise_it_is_consistent_and_does_no_harm():
     assert np.mean(rmse) <= 1.2 * np.mean(rmse_ins)
 
 
+def test_the_position_walk_keeps_a_drifted_track_tasman_seed_from_an_overconfident_false_lock():
+    """track-tasman, seed 16 (the INS drifts 19 km, its own mean NEES 12.4): without the position walk mpf locks
+    2-3 km off with a 0.4-0.9 km sigma for hours (measured: RMSE 3 762 m, mean NEES 47); the preset's walk
+    (116 m/sqrt(h)) keeps its cloud wide enough to find the track again (2 751 m, NEES 8.3)."""
+    from gravnav.metrics import consistency
+
+    cfg = load_scenario("track-tasman")
+    options = dict(cfg.experiment.matcher_options["mpf"])
+    assert options["position_random_walk_m_sqrt_h"] == 116.0
+    world = build_world(cfg, 16)
+    samples = world.matching_samples()
+    truth = world.truth_at(np.array([s.t for s in samples]))
+    nees = {}
+    for walk in (0.0, 116.0):
+        fixes = _run(world, samples, {**options, "position_random_walk_m_sqrt_h": walk}, 16)
+        pos, cov = np.array([f.position for f in fixes]), np.array([f.covariance for f in fixes])
+        nees[walk] = consistency(pos, cov, truth)["nees_mean"]
+    print(nees)
+    assert nees[0.0] > 25.0 and nees[116.0] < 15.0
+
+
 # ------------------------------------------------------------- map-error model
 def test_the_first_order_map_error_blocks_are_the_exponential_model():
     from gravnav.map_error_process import map_error_blocks
