@@ -520,9 +520,9 @@ def warm_up_before_ready(stack: contextlib.ExitStack, map_config, figure_process
     """The end's imports and the figure worker's warm-up, done before the evaluator announces itself ready.
 
     For a paced run (``--warm-up-first``): beside the stream, the 0.5 s of imports
-    and the worker's 0.5 s of CPU (measured) fell on the matchers' first samples,
-    whose gravity-to-fix latency then was 20-40 ms against ~5 ms later. Returns the
-    figure worker (None without one).
+    and the worker's 0.5 s of CPU (measured) fell on the stream's first second, where
+    with the source's forming they kept both cores busy while the matchers' first
+    samples came. Returns the figure worker (None without one).
     """
     t0 = time.perf_counter()
     figures = stack.enter_context(FigureProcess(map_config)) if figure_process else None
