@@ -21,3 +21,12 @@ def test_the_particle_filter_benchmark_reports_the_yardstick_ratio_and_the_floor
     assert out["pf_speedup_vs_bootstrap_1"]["200"] > 0
     floor = out["step_floor"]["200"]
     assert np.isclose(floor["bootstrap_1_over_floor"], out["bootstrap-1"]["200"]["median_ms"] / floor["floor_ms"])
+
+
+def test_the_first_messages_benchmark_delivers_every_large_message_over_loopback():
+    # three real processes on 127.0.0.1 with the services' zenoh config; the figures are the benchmark's
+    from benchmarks.bench_first_messages import LARGE_MESSAGES, one_mode
+
+    out = one_mode(False, 4000)
+    assert len(out["latency_ms"]) == LARGE_MESSAGES
+    assert all(ms > 0 for ms in out["latency_ms"]) and len(out["first_two_ms"]) == 2
