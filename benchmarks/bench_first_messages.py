@@ -118,11 +118,9 @@ def main(argv: list[str] | None = None) -> int:
         out[mode] = r = one_mode(shm, args.size)
         print(f"{mode}: first two {r['first_two_ms']} ms, the later {len(r['latency_ms']) - 2} median "
               f"{r['later_median_ms']} ms", flush=True)
-    if args.json:
-        from pathlib import Path
+    from benchmarks.bench_speed import write_figures
 
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
+    write_figures(args.json, out)
     return 0
 
 
