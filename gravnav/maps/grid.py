@@ -277,16 +277,16 @@ class GravityMap:
     def interp(self, p, method: Method | None = None) -> np.ndarray:
         """Anomaly [mGal] at ``p[..., 2]`` [m]; NaN outside coverage."""
         method = method or self.method
+        if method not in ("bilinear", "bicubic"):
+            raise ValueError(f"unknown interpolation method {method!r}")
+        i, j, u, v, inside = self._cells(p)
         if method == "bilinear":
-            i, j, u, v, inside = self._cells(p)
             m00, m01, m10, m11 = self._corners(i, j)
             a = 1 - u
             m = (1 - v) * (a * m00 + u * m01) + v * (a * m10 + u * m11)
-            return np.where(inside, m, np.nan)
-        if method != "bicubic":
-            raise ValueError(f"unknown interpolation method {method!r}")
-        i, j, u, v, inside = self._cells(p)
-        return np.where(inside, self._bicubic(i, j, u, v, gradient=False)[0], np.nan)
+        else:
+            m = self._bicubic(i, j, u, v, gradient=False)[0]
+        return np.where(inside, m, np.nan)
 
     def gradient(self, p, method: Method | None = None) -> np.ndarray:
         """Gradient ``[dm/dx, dm/dy]`` [mGal/m] at ``p[..., 2]`` [m]."""

@@ -26,6 +26,7 @@ matcher's stream of random numbers is the same offline and inside a service.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import zlib
 from dataclasses import dataclass, field
@@ -271,6 +272,4 @@ def _truth_field(w, ref: GravityMap, ss_map: np.random.SeedSequence, *, measured
             correlation_m=w.map_error_correlation_m,
             datum_offset_mgal=w.datum_offset_mgal,
         )
-    if truth.method == method:
-        return truth
-    return GravityMap(truth.values, truth.x0, truth.y0, truth.dx, truth.dy, truth.frame, truth.name, method)
+    return truth if truth.method == method else dataclasses.replace(truth, method=method)
