@@ -77,6 +77,10 @@ class BenchPlan:
     restart_policy : RestartPolicy
         How often a child that dies is restarted with its own command line
         (``services.runtime.supervision``); past that it is recorded as failed.
+    fork_services : bool
+        Start the services (not a ``wrap``-ped or external child) as forks of one
+        warmed-up fork server (``services.runtime.forked_start``) rather than fresh
+        interpreters; a restart is always a fresh interpreter of the command line.
     """
 
     run_id: str
@@ -98,6 +102,7 @@ class BenchPlan:
     zenoh_configs: Path | None = None
     lease_s: float | None = BENCH_LEASE_S
     restart_policy: RestartPolicy = field(default_factory=RestartPolicy)
+    fork_services: bool = True
 
     @property
     def realtime(self) -> float:

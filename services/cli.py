@@ -271,6 +271,7 @@ def bench_plan_of(args):
         plan = simulated_plan(args.preset, out=out, **common)
     plan.foxglove = bool(args.foxglove)
     plan.checkpoints = not args.no_checkpoints
+    plan.fork_services = not args.fresh_interpreters
     plan.zenoh_configs = Path(args.zenoh_configs) if args.zenoh_configs is not None else None
     return plan
 
@@ -504,6 +505,9 @@ def add_bench_parser(add) -> None:
     be.add_argument("--no-checkpoints", action="store_true",
                     help="start the matchers without --checkpoint-dir (by default they checkpoint into RUN/checkpoints "
                          "and a restarted matcher goes on from its checkpoint)")
+    be.add_argument("--fresh-interpreters", action="store_true",
+                    help="start every service as a new Python interpreter (by default they are forks of one fork server "
+                         "that has imported numpy, scipy, zenoh and the project once; a restart is always a new interpreter)")
     be.add_argument("--zenoh-configs", metavar="DIR",
                     help="folder of zenoh json5 files per child (NAME.json5, e.g. matcher-tercom.json5, else SERVICE.json5, "
                          "else client.json5; launcher.json5 for the launcher): per-service credentials for an ACL router")

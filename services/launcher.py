@@ -38,6 +38,7 @@ from messages import keys
 from messages.types import Control, Metrics, ServiceStatus
 from services.bench_plan import CORE_SERVICES, BenchError, BenchPlan
 from services.files.segments import session_segments
+from services.runtime.forked_start import ServiceForker, service_module
 from services.runtime.logs import log_event
 from services.runtime.presence import Presence, follow
 from services.runtime.resume import HOLD_SERVICES, RESENT
@@ -75,6 +76,7 @@ class Bench:
         self.rss = RssMonitor()
         self.supervisor = Supervisor(self.restart, self.presence.live_instances, plan.restart_policy)
         self.incomplete: str | None = None  # why the run has no evaluator's results, when it has none
+        self.forker: ServiceForker | None = None  # the fork server of the services, once one is started
 
     @property
     def all_labels(self) -> list[str]:
@@ -89,19 +91,29 @@ class Bench:
             argv = [*argv, "--config", str(conf)]
         argv = [*self.plan.wrap.get(name, []), *argv]
         child = Child(name, service, argv, logs / f"{name}.log")
-        self._popen(child, "wb")
+        self._popen(child, "wb", fork=self.plan.fork_services and name not in self.plan.wrap)
         self.children.append(child)
         log_event(_log, "spawned", name=name, pid=child.proc.pid)
         return child
 
-    @staticmethod
-    def _popen(child: Child, log_mode: str) -> None:
+    def _popen(self, child: Child, log_mode: str, *, fork: bool = False) -> None:
+        """Start ``child`` (its ``proc``): forked from the fork server when ``fork`` and it is a service's
+        command line (``services.runtime.forked_start``; measured: see that module), else ``Popen``."""
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         # one BLAS/OpenMP thread per child unless the user chose otherwise: the bench's parallelism
         # is its processes, and a threaded BLAS in each matcher oversubscribes the cores (its
         # spinning threads made PC-MAPF-GM's small matrix products 4x slower on a busy host)
         for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
             env.setdefault(var, "1")
+        if fork and service_module(child.argv) is not None:
+            try:
+                if self.forker is None:
+                    self.forker = ServiceForker()
+                child.proc = self.forker.start(child.argv, env, child.log_path, log_mode)
+                return
+            except (OSError, RuntimeError, ValueError) as exc:  # no fork server: a fresh interpreter
+                log_event(_log, "fork_unavailable", logging.WARNING, name=child.name, error=repr(exc))
+                self.plan.fork_services = False
         with open(child.log_path, log_mode) as fh:
             child.proc = subprocess.Popen(child.argv, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                           env=env, start_new_session=True)

@@ -120,7 +120,7 @@ def test_a_paced_bench_has_its_evaluator_warm_up_before_it_is_ready(tmp_path, mo
     import types
 
     nothing = types.SimpleNamespace(pid=0)
-    monkeypatch.setattr(Bench, "_popen", staticmethod(lambda child, mode: setattr(child, "proc", nothing)))
+    monkeypatch.setattr(Bench, "_popen", staticmethod(lambda child, mode, **_: setattr(child, "proc", nothing)))
     bench.start()
     argv = {c.name: c.argv for c in bench.children}
     assert ("--warm-up-first" in argv["evaluator"]) is warm

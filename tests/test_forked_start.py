@@ -1,0 +1,107 @@
+"""The services forked from the warmed-up fork server (``services.runtime.forked_start``).
+
+What the launcher relies on, with real forks of the server: the exit code of a
+service (argparse's 2, SIGKILL's -9, a SIGTERM'd router's 0), ``wait`` raising
+``TimeoutExpired`` like ``Popen``, each service its own session (``killpg``), its
+log as standard streams (truncated or appended), its environment the one given,
+and which command lines are forked at all. Every wait is bounded; the router
+listens on the loopback only.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from services.runtime.forked_start import ForkedProcess, ServiceForker, service_module
+from services.runtime.supervision import free_loopback_port, wait_tcp
+
+
+@pytest.fixture(scope="module")
+def forker() -> ServiceForker:
+    return ServiceForker()
+
+
+def _env(**extra) -> dict:
+    return dict(os.environ, PYTHONUNBUFFERED="1", **extra)
+
+
+def test_only_this_interpreters_services_are_forked():
+    assert service_module([sys.executable, "-m", "services.matcher", "--run", "r"]) == "services.matcher"
+    assert service_module(["/usr/bin/python3", "-m", "services.matcher"]) is None  # another interpreter
+    assert service_module([sys.executable, "-m", "pytest"]) is None
+    assert service_module(["ip", "netns", "exec", "b", sys.executable, "-m", "services.matcher"]) is None
+    assert service_module(["/bin/sh", "-c", "python -m services.matcher"]) is None
+    with pytest.raises(ValueError, match="not a service command line"):
+        ServiceForker().start(["/bin/sh", "-c", "true"], {}, "/dev/null", "wb")
+
+
+@pytest.mark.parametrize("arg, code, says", [("7", 7, None), ("raise", 1, "RuntimeError: the probe's own failure")])
+def test_the_child_has_the_given_environment_and_ends_with_mains_code(forker, tmp_path, arg, code, says):
+    from services.runtime.forked_start import run_service
+
+    forker._ensure_server()
+    log = tmp_path / "probe.log"
+    process = forker._context.Process(target=run_service, args=("tests.fork_probe", [arg], _env(GRAVNAV_FORK_PROBE="given"),
+                                                                 str(log), "wb"))
+    process.start()
+    proc = ForkedProcess(process, ["probe"])
+    assert proc.wait(30) == code
+    text = log.read_text()
+    assert f"probe=given getenv=given argv=['{arg}']" in text, text
+    assert says is None or says in text
+
+
+def test_a_bad_argument_is_exit_code_2_with_its_message_in_the_log(forker, tmp_path):
+    log = tmp_path / "router.log"
+    log.write_text("old\n")
+    proc = forker.start([sys.executable, "-m", "services.router", "--no-such-flag"], _env(), log, "wb")
+    assert isinstance(proc, ForkedProcess)
+    assert proc.wait(30) == 2 and proc.poll() == 2 and proc.returncode == 2
+    text = log.read_text()
+    assert "old" not in text and "--no-such-flag" in text and "usage:" in text
+
+
+def test_a_sigkill_is_minus_9_and_the_service_leads_its_own_session(forker, tmp_path):
+    port = free_loopback_port()
+    log = tmp_path / "router.log"
+    log.write_text("before\n")
+    argv = [sys.executable, "-m", "services.router", "--listen", f"tcp/127.0.0.1:{port}"]
+    proc = forker.start(argv, _env(), log, "ab")
+    try:
+        assert wait_tcp("127.0.0.1", port, 30.0), log.read_text()
+        assert proc.poll() is None
+        with pytest.raises(subprocess.TimeoutExpired):
+            proc.wait(0.05)
+        assert os.getsid(proc.pid) == proc.pid and os.getpgid(proc.pid) == proc.pid  # like start_new_session
+        os.killpg(proc.pid, signal.SIGKILL)
+        assert proc.wait(10) == -signal.SIGKILL
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+    assert log.read_text().startswith("before\n")  # appended, as a restarted child's log is
+
+
+def test_a_sigterm_ends_a_service_as_its_own_handler_says(forker, tmp_path):
+    port = free_loopback_port()
+    log = tmp_path / "router.log"
+    proc = forker.start([sys.executable, "-m", "services.router", "--listen", f"tcp/127.0.0.1:{port}"], _env(),
+                        log, "wb")
+    try:
+        assert wait_tcp("127.0.0.1", port, 30.0), log.read_text()
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(15) == 0, log.read_text()
+        assert time.monotonic() - t0 < 10
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+    assert "event=ready" in log.read_text()
+    proc.send_signal(signal.SIGTERM)  # ended and reaped: nothing to signal, no error
