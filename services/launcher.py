@@ -38,7 +38,7 @@ from messages import keys
 from messages.types import Control, Metrics, ServiceStatus
 from services.bench_plan import CORE_SERVICES, BenchError, BenchPlan
 from services.files.segments import session_segments
-from services.runtime.forked_start import ServiceForker, service_module
+from services.runtime.forked_start import ForkedProcess, ServiceForker, service_module
 from services.runtime.logs import log_event
 from services.runtime.presence import Presence, follow
 from services.runtime.resume import HOLD_SERVICES, RESENT
@@ -93,7 +93,7 @@ class Bench:
         child = Child(name, service, argv, logs / f"{name}.log")
         self._popen(child, "wb", fork=self.plan.fork_services and name not in self.plan.wrap)
         self.children.append(child)
-        log_event(_log, "spawned", name=name, pid=child.proc.pid)
+        log_event(_log, "spawned", name=name, pid=child.proc.pid, forked=child.forked)
         return child
 
     def _popen(self, child: Child, log_mode: str, *, fork: bool = False) -> None:
@@ -110,6 +110,7 @@ class Bench:
                 if self.forker is None:
                     self.forker = ServiceForker()
                 child.proc = self.forker.start(child.argv, env, child.log_path, log_mode)
+                child.forked = True
                 return
             except (OSError, RuntimeError, ValueError) as exc:  # no fork server: a fresh interpreter
                 log_event(_log, "fork_unavailable", logging.WARNING, name=child.name, error=repr(exc))
@@ -232,7 +233,16 @@ class Bench:
                     log_event(_log, "kill", logging.WARNING, name=c.name)
                     os.killpg(c.proc.pid, signal.SIGKILL)
                     c.proc.wait(5)
-        return {c.name: (c.proc.returncode if c.proc else None) for c in self.children}
+        return {c.name: (c.proc.returncode if c.proc and getattr(c.proc, "exit_code_known", True) else None)
+                for c in self.children}  # None: not started, or forked by a fork server that went before it
+
+    def fork_summary(self) -> dict:
+        """results.json's ``fork_server``: the children started as its forks, its start [s], and whether it went
+        before one of them (their exit codes are then unknown: null in ``exit_codes``)."""
+        forked = [c.name for c in self.children if c.forked]
+        return {"children": forked,
+                "start_s": round(self.forker.server_start_s, 3) if self.forker and self.forker.server_start_s else None,
+                "lost": any(isinstance(c.proc, ForkedProcess) and not c.proc.exit_code_known for c in self.children)}
 
     # -- the run
     @property
@@ -348,6 +358,7 @@ class Bench:
             "exit_codes": exit_codes,
             "rss_mb": self.rss.summary(),
             "refused_statuses": list(self.refused_statuses),
+            "fork_server": self.fork_summary(),
             **self.supervisor.summary(),
         }
         path.write_text(json.dumps(results, indent=2) + "\n")

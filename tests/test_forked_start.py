@@ -105,3 +105,33 @@ def test_a_sigterm_ends_a_service_as_its_own_handler_says(forker, tmp_path):
             proc.wait(10)
     assert "event=ready" in log.read_text()
     proc.send_signal(signal.SIGTERM)  # ended and reaped: nothing to signal, no error
+
+
+def test_a_dead_fork_server_leaves_its_services_running_and_watched(forker, tmp_path):
+    """The fork server SIGKILLed: its pipe reads as exit code 255 of everything it forked; the router it forked
+    runs on and reads as running (no second copy would be started), then its end is seen (255: unknowable)."""
+    from multiprocessing import forkserver
+
+    port = free_loopback_port()
+    log = tmp_path / "router.log"
+    proc = forker.start([sys.executable, "-m", "services.router", "--listen", f"tcp/127.0.0.1:{port}"], _env(),
+                        log, "wb")
+    try:
+        assert wait_tcp("127.0.0.1", port, 30.0), log.read_text()
+        server = forkserver._forkserver._forkserver_pid
+        os.kill(server, signal.SIGKILL)  # not reaped here: multiprocessing reaps it when it starts the next one
+        deadline = time.monotonic() + 10
+        while proc._process.exitcode is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert proc._process.exitcode == 255  # what multiprocessing alone would say
+        assert proc.poll() is None and wait_tcp("127.0.0.1", port, 1.0)
+        with pytest.raises(subprocess.TimeoutExpired):
+            proc.wait(0.2)
+        proc.send_signal(signal.SIGKILL)
+        assert proc.wait(10) == 255 and proc.poll() == 255
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+    again = forker.start([sys.executable, "-m", "services.router", "--no-such-flag"], _env(), tmp_path / "r2.log", "wb")
+    assert again.wait(30) == 2  # a new fork server for the next start
+    assert forkserver._forkserver._forkserver_pid != server

@@ -302,3 +302,46 @@ def test_a_child_restarted_too_often_is_recorded_failed_and_the_run_still_ends(t
     assert results["bench"]["failed"] == ["evaluator"] and results["bench"]["restarts"] == {}
     on_disk = json.loads((out / "results.json").read_text())
     assert on_disk["incomplete"] == results["incomplete"] and on_disk["bench"]["faults"] == [fault]
+
+
+def test_a_fork_server_killed_mid_run_costs_nothing(tmp_path, offline, capsys):
+    """The fork server the services were forked from, SIGKILLed once the stream has begun: no service is taken for
+    dead or started twice, the run completes with every fix (the offline ones), and results.json says the server
+    went (the forked children's exit codes are then unknown: null)."""
+    from multiprocessing import forkserver
+
+    out = tmp_path / "fork-server"
+    seen: dict = {"stamps": {}}
+    plan = simulated_plan(PRESET, out=out, seed=SEED, matchers=MATCHERS, overrides=[f"trajectory.duration_h={HOURS}"],
+                          timeout_s=150)
+
+    def hook(bench: Bench) -> None:
+        def run() -> None:
+            with zenoh.open(zenoh_config("client", connect=[bench.endpoint])) as s:
+                sub = s.declare_subscriber(keys.sensor_ins(bench.plan.run_id),
+                                           lambda smp: seen["stamps"].setdefault(len(seen["stamps"]), 1))
+                seen["reached"] = wait_until(lambda: len(seen["stamps"]) >= 5, 60.0, step_s=0.002)
+                seen["server"] = forkserver._forkserver._forkserver_pid
+                os.kill(seen["server"], signal.SIGKILL)
+                sub.undeclare()
+
+        seen["thread"] = threading.Thread(target=run, daemon=True)
+        seen["thread"].start()
+
+    plan.on_started = hook
+    results = Bench(plan).run()
+    seen["thread"].join(10)
+    bench = results["bench"]
+    assert seen["reached"] and "incomplete" not in results, results.get("incomplete")
+    assert bench["faults"] == [] and bench["restarts"] == {}, bench["faults"]
+    forked = bench["fork_server"]["children"]
+    assert set(forked) == {"router", "map", "simulator", "evaluator", "recorder", *(f"matcher-{m}" for m in MATCHERS)}
+    assert bench["fork_server"]["lost"] is True
+    assert all(bench["exit_codes"][name] is None for name in forked), bench["exit_codes"]
+    tracks = np.load(out / "tracks" / f"{PRESET}-seed{SEED}.npz")
+    for label in MATCHERS:
+        assert results["matchers"][label]["fixes"] == len(offline["tracks"][label]), label
+        np.testing.assert_array_equal(tracks[label], offline["tracks"][label], err_msg=label)
+    with capsys.disabled():
+        print(f"\nfork server (pid {seen['server']}) SIGKILLed at the stream's start: 0 faults, 0 restarts, "
+              f"every fix the offline one; bench {bench['wall_s']:.1f} s")

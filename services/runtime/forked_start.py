@@ -26,6 +26,8 @@ import contextlib
 import importlib
 import multiprocessing
 import os
+import select
+import signal
 import subprocess
 import sys
 import time
@@ -36,6 +38,8 @@ PRELOAD = ("services.router", "services.map", "services.simulator", "services.re
            "services.recorder", "services.matcher", "gravnav.scenario.world", "gravnav.matchers")
 #: The environment the fork server starts with (its imports then hold one BLAS/OpenMP thread, as the services do).
 SERVER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+#: How often a wait looks again at a service whose end it waits for [s].
+WAIT_STEP_S = 0.05
 
 
 def service_module(argv: list[str]) -> str | None:
@@ -84,32 +88,74 @@ def run_service(module: str, args: list[str], env: dict, log_path: str, log_mode
 
 
 class ForkedProcess:
-    """The :class:`subprocess.Popen` face of a forked service (what the launcher and the supervisor use)."""
+    """The :class:`subprocess.Popen` face of a forked service (what the launcher and the supervisor use).
+
+    The exit code comes from the fork server (which reaps the service). The service's
+    own liveness comes from a pidfd opened at its start (Linux): were the fork server
+    itself to die (its pipe closes, which ``multiprocessing`` reads as exit code 255 of
+    every service it forked), a service still running reads as running, so the
+    supervisor does not start a second copy beside it; once it ends, its exit code is
+    unknowable (it is no longer the fork server's child) and reads as 255.
+    """
 
     def __init__(self, process: multiprocessing.process.BaseProcess, argv: list[str]):
         self._process = process
         self.args = argv
         self.pid: int = process.pid
         self.returncode: int | None = None
+        self.exit_code_known = True  # False once the fork server went before the service (its code is then 255)
+        self._pidfd: int | None = None
+        with contextlib.suppress(AttributeError, OSError):  # no pidfd (not Linux), or already gone and reaped
+            self._pidfd = os.pidfd_open(self.pid)
+
+    def _running(self) -> bool:
+        """True while the service's pidfd says it has not exited (False without a pidfd)."""
+        if self._pidfd is None:
+            return False
+        return not select.select([self._pidfd], [], [], 0)[0]
 
     def poll(self) -> int | None:
         """The exit code once the service has ended (``-signum`` for a signal's death), else None."""
         if self.returncode is None:
-            self.returncode = self._process.exitcode
+            rc = self._process.exitcode
+            if rc is not None and self._running():
+                self.exit_code_known = False  # the server's pipe closed with the service still running
+            elif rc is not None:
+                self.returncode = rc
+                self._close()
         return self.returncode
 
     def wait(self, timeout: float | None = None) -> int:
         """Wait up to ``timeout`` [s] (None: for ever); raises :class:`subprocess.TimeoutExpired` like ``Popen``."""
-        self._process.join(timeout)
-        if self.poll() is None:
-            raise subprocess.TimeoutExpired(self.args, timeout)
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self.poll() is None:
+            left = None if deadline is None else deadline - time.monotonic()
+            if left is not None and left <= 0:
+                raise subprocess.TimeoutExpired(self.args, timeout)
+            step = WAIT_STEP_S if left is None else min(WAIT_STEP_S, left)
+            if self._process.exitcode is None:
+                self._process.join(step)  # the fork server's report of its exit code
+            elif self._pidfd is not None:
+                select.select([self._pidfd], [], [], step)  # the fork server is gone: the service's own end
         return self.returncode
 
     def send_signal(self, sig: int) -> None:
         """Send ``sig`` unless the service has ended (and been reaped)."""
         if self.poll() is None:
             with contextlib.suppress(ProcessLookupError):
-                os.kill(self.pid, sig)
+                if self._pidfd is not None:
+                    signal.pidfd_send_signal(self._pidfd, sig)
+                else:
+                    os.kill(self.pid, sig)
+
+    def _close(self) -> None:
+        if self._pidfd is not None:
+            os.close(self._pidfd)
+            self._pidfd = None
+
+    def __del__(self):
+        with contextlib.suppress(Exception):
+            self._close()
 
 
 class ServiceForker:
@@ -121,22 +167,22 @@ class ServiceForker:
         self.server_start_s: float | None = None
 
     def _ensure_server(self) -> None:
-        if self.server_start_s is not None:
-            return
+        """The fork server, started (or started again, were it gone) in :data:`SERVER_ENV`."""
         from multiprocessing import forkserver
 
         t0 = time.perf_counter()
         saved = {k: os.environ.get(k) for k in SERVER_ENV}
         os.environ.update(SERVER_ENV)  # the server's environment is this process's at its start
         try:
-            forkserver.ensure_running()
+            forkserver.ensure_running()  # alive: one waitpid
         finally:
             for k, v in saved.items():
                 if v is None:
                     os.environ.pop(k, None)
                 else:
                     os.environ[k] = v
-        self.server_start_s = time.perf_counter() - t0
+        if self.server_start_s is None:
+            self.server_start_s = time.perf_counter() - t0
 
     def start(self, argv: list[str], env: dict, log_path: Path, log_mode: str) -> ForkedProcess:
         """Fork the service of ``argv`` (see :func:`service_module`) with ``env``, its streams to ``log_path``."""

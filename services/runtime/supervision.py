@@ -114,9 +114,10 @@ class Child:
     service: str
     argv: list[str]
     log_path: Path
-    proc: subprocess.Popen | None = None
+    proc: subprocess.Popen | None = None  # or a services.runtime.forked_start.ForkedProcess
     restarts: int = 0
     failed: bool = False
+    forked: bool = False  # its first start was a fork of the fork server (a restart never is)
 
     def tail(self, n: int = 15) -> str:
         try:
@@ -196,6 +197,8 @@ class Supervisor:
         recent = [t for t in self._times.get(child.name, []) if now - t < self.policy.window_s]
         record = {"child": child.name, "service": child.service, "pid": child.proc.pid, **exit_fields(rc),
                   "at_s": self._since(now), "at_utc": utc_now_iso(), "restarts_before": child.restarts}
+        if not getattr(child.proc, "exit_code_known", True):  # forked, and its fork server went first
+            record["exit_code"] = None
         before = self.live_instances(child.name)
         self.faults.append(record)
         if len(recent) >= self.policy.max_restarts:
