@@ -237,11 +237,12 @@ class Bench:
                 for c in self.children}  # None: not started, or forked by a fork server that went before it
 
     def fork_summary(self) -> dict:
-        """results.json's ``fork_server``: the children started as its forks, its start [s], and whether it went
+        """results.json's ``fork_server``: the children started as its forks, the first fork's wait (the server's
+        start and imports) [s], and whether it went
         before one of them (their exit codes are then unknown: null in ``exit_codes``)."""
         forked = [c.name for c in self.children if c.forked]
         return {"children": forked,
-                "start_s": round(self.forker.server_start_s, 3) if self.forker and self.forker.server_start_s else None,
+                "first_start_s": round(self.forker.first_start_s, 3) if self.forker and self.forker.first_start_s else None,
                 "lost": any(isinstance(c.proc, ForkedProcess) and not c.proc.exit_code_known for c in self.children)}
 
     # -- the run

@@ -31,6 +31,15 @@ def _env(**extra) -> dict:
     return dict(os.environ, PYTHONUNBUFFERED="1", **extra)
 
 
+def _router(forker: ServiceForker, log, mode: str = "wb") -> tuple[ForkedProcess, int]:
+    """A forked router on a free loopback port, listening (its process and port)."""
+    port = free_loopback_port()
+    proc = forker.start([sys.executable, "-m", "services.router", "--listen", f"tcp/127.0.0.1:{port}"], _env(), log,
+                        mode)
+    assert wait_tcp("127.0.0.1", port, 30.0), log.read_text()
+    return proc, port
+
+
 def test_only_this_interpreters_services_are_forked():
     assert service_module([sys.executable, "-m", "services.matcher", "--run", "r"]) == "services.matcher"
     assert service_module(["/usr/bin/python3", "-m", "services.matcher"]) is None  # another interpreter
@@ -68,13 +77,10 @@ def test_a_bad_argument_is_exit_code_2_with_its_message_in_the_log(forker, tmp_p
 
 
 def test_a_sigkill_is_minus_9_and_the_service_leads_its_own_session(forker, tmp_path):
-    port = free_loopback_port()
     log = tmp_path / "router.log"
     log.write_text("before\n")
-    argv = [sys.executable, "-m", "services.router", "--listen", f"tcp/127.0.0.1:{port}"]
-    proc = forker.start(argv, _env(), log, "ab")
+    proc, _ = _router(forker, log, "ab")
     try:
-        assert wait_tcp("127.0.0.1", port, 30.0), log.read_text()
         assert proc.poll() is None
         with pytest.raises(subprocess.TimeoutExpired):
             proc.wait(0.05)
@@ -89,12 +95,9 @@ def test_a_sigkill_is_minus_9_and_the_service_leads_its_own_session(forker, tmp_
 
 
 def test_a_sigterm_ends_a_service_as_its_own_handler_says(forker, tmp_path):
-    port = free_loopback_port()
     log = tmp_path / "router.log"
-    proc = forker.start([sys.executable, "-m", "services.router", "--listen", f"tcp/127.0.0.1:{port}"], _env(),
-                        log, "wb")
+    proc, _ = _router(forker, log)
     try:
-        assert wait_tcp("127.0.0.1", port, 30.0), log.read_text()
         t0 = time.monotonic()
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(15) == 0, log.read_text()
@@ -112,12 +115,8 @@ def test_a_dead_fork_server_leaves_its_services_running_and_watched(forker, tmp_
     runs on and reads as running (no second copy would be started), then its end is seen (255: unknowable)."""
     from multiprocessing import forkserver
 
-    port = free_loopback_port()
-    log = tmp_path / "router.log"
-    proc = forker.start([sys.executable, "-m", "services.router", "--listen", f"tcp/127.0.0.1:{port}"], _env(),
-                        log, "wb")
+    proc, port = _router(forker, tmp_path / "router.log")
     try:
-        assert wait_tcp("127.0.0.1", port, 30.0), log.read_text()
         server = forkserver._forkserver._forkserver_pid
         os.kill(server, signal.SIGKILL)  # not reaped here: multiprocessing reaps it when it starts the next one
         deadline = time.monotonic() + 10

@@ -164,13 +164,12 @@ class ServiceForker:
     def __init__(self):
         self._context = multiprocessing.get_context("forkserver")
         self._context.set_forkserver_preload(list(PRELOAD))
-        self.server_start_s: float | None = None
+        self.first_start_s: float | None = None  # the first start's wait [s]: the server's start and imports
 
     def _ensure_server(self) -> None:
         """The fork server, started (or started again, were it gone) in :data:`SERVER_ENV`."""
         from multiprocessing import forkserver
 
-        t0 = time.perf_counter()
         saved = {k: os.environ.get(k) for k in SERVER_ENV}
         os.environ.update(SERVER_ENV)  # the server's environment is this process's at its start
         try:
@@ -181,16 +180,17 @@ class ServiceForker:
                     os.environ.pop(k, None)
                 else:
                     os.environ[k] = v
-        if self.server_start_s is None:
-            self.server_start_s = time.perf_counter() - t0
 
     def start(self, argv: list[str], env: dict, log_path: Path, log_mode: str) -> ForkedProcess:
         """Fork the service of ``argv`` (see :func:`service_module`) with ``env``, its streams to ``log_path``."""
         module = service_module(argv)
         if module is None:
             raise ValueError(f"not a service command line: {argv[:3]}")
+        t0 = time.perf_counter()
         self._ensure_server()
         process = self._context.Process(target=run_service, name=module,
                                         args=(module, list(argv[3:]), dict(env), str(log_path), log_mode))
-        process.start()
+        process.start()  # the first waits for the server's imports (its pid comes once they are done)
+        if self.first_start_s is None:
+            self.first_start_s = time.perf_counter() - t0
         return ForkedProcess(process, argv)
