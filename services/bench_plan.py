@@ -80,7 +80,8 @@ class BenchPlan:
     fork_services : bool
         Start the services (not a ``wrap``-ped or external child) as forks of one
         warmed-up fork server (``services.runtime.forked_start``) rather than fresh
-        interpreters; a restart is always a fresh interpreter of the command line.
+        interpreters; a forked child is restarted the same way (its command line's module and arguments), a
+        fresh interpreter when no fork server can be had.
     """
 
     run_id: str

@@ -507,7 +507,7 @@ def add_bench_parser(add) -> None:
                          "and a restarted matcher goes on from its checkpoint)")
     be.add_argument("--fresh-interpreters", action="store_true",
                     help="start every service as a new Python interpreter (by default they are forks of one fork server "
-                         "that has imported numpy, scipy, zenoh and the project once; a restart is always a new interpreter)")
+                         "that has imported numpy, scipy, zenoh and the project once, and so is a restart)")
     be.add_argument("--zenoh-configs", metavar="DIR",
                     help="folder of zenoh json5 files per child (NAME.json5, e.g. matcher-tercom.json5, else SERVICE.json5, "
                          "else client.json5; launcher.json5 for the launcher): per-service credentials for an ACL router")

@@ -125,9 +125,9 @@ class Bench:
         with open(child.log_path, "ab") as fh:
             fh.write(f"--- gravnav bench: {child.name} (pid {old.pid}) exited with {old.returncode}; restarted ---\n"
                      .encode())
-        self._popen(child, "ab")
+        self._popen(child, "ab", fork=child.forked and self.plan.fork_services)  # the same argv, the same way
         log_event(_log, "restarted", logging.WARNING, name=child.name, pid=child.proc.pid, old_pid=old.pid,
-                  exit_code=old.returncode)
+                  exit_code=old.returncode, forked=isinstance(child.proc, ForkedProcess))
 
     def _module(self, module: str, args: list[str]) -> list[str]:
         return [sys.executable, "-m", module, *args, "--log-level", self.plan.log_level]

@@ -334,6 +334,7 @@ def _inject_faults(events: dict):
     def hook(bench: Bench) -> None:
         run = bench.plan.run_id
         seen: list[tuple[float, str, str, int]] = []  # (arrival, label, publisher, k) of every fix
+        bench.plan.fork_services = False  # the restarts below are fresh interpreters, as the supervisor's are
 
         def on_fix(smp) -> None:
             m = decode(smp.payload.to_bytes())

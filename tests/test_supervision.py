@@ -16,7 +16,8 @@ downtime, and the matchers not killed give exactly the offline fixes, all of the
   faster ones drop what comes twice): nothing is lost;
 * matcher (paced at 180x, so that the stream is still on when it is back):
   tercom goes on from its checkpoint (one outage window of missing fixes,
-  scored), ins is untouched.
+  scored; none when its restart, a fork, is back before the next sample), ins
+  is untouched.
 
 Each test prints what it measured. Every wait is bounded.
 """
@@ -133,6 +134,7 @@ def test_a_child_killed_mid_run_is_restarted_and_the_run_completes(tmp_path, off
     fault = faults[0]
     assert fault["signal"] == "SIGKILL" and fault["exit_code"] == -signal.SIGKILL and fault["pid"] == seen["pid"]
     assert fault["restarted"] and not fault["failed"] and fault["downtime_s"] is not None, fault
+    assert fault["restart_forked"] is True, fault  # forked again, as it was started
     assert bench["restarts"] == {child: 1} and bench["failed"] == []
     assert bench["exit_codes"][child] == 0, bench["exit_codes"]  # the restarted one ended with the run
     untouched = [m for m in MATCHERS if f"matcher-{m}" != child]
@@ -196,12 +198,15 @@ def _simulator(out, results, tracks, offline, lost) -> None:
 
 def _matcher(out, results, tracks, offline, lost) -> None:
     missing = np.flatnonzero(~np.isfinite(tracks["tercom"]).all(axis=1))
-    assert missing.size > 0 and np.array_equal(missing, np.arange(missing.min(), missing.max() + 1))
-    lo, hi = int(missing.min()), int(missing.max())
-    np.testing.assert_array_equal(tracks["tercom"][:lo], offline["tracks"]["tercom"][:lo])
-    assert np.isfinite(tracks["tercom"][hi + 1:]).all() and hi + 1 < len(tracks["tercom"])
     outages = results["bus"]["matchers"]["tercom"]["outages"]
-    assert [(o["k_first"], o["k_last"]) for o in outages] == [(lo, hi)], outages
+    if missing.size == 0:  # the forked restart (0.25 s) was back before the next sample (one per 0.33 s at 180x)
+        assert outages == [] and results["matchers"]["tercom"]["fixes"] == len(tracks["tercom"]), outages
+    else:  # one window of missing fixes, scored, the offline fixes before it
+        assert np.array_equal(missing, np.arange(missing.min(), missing.max() + 1))
+        lo, hi = int(missing.min()), int(missing.max())
+        np.testing.assert_array_equal(tracks["tercom"][:lo], offline["tracks"]["tercom"][:lo])
+        assert np.isfinite(tracks["tercom"][hi + 1:]).all() and hi + 1 < len(tracks["tercom"])
+        assert [(o["k_first"], o["k_last"]) for o in outages] == [(lo, hi)], outages
     log = (out / "logs" / "matcher-tercom.log").read_text()
     assert "restarted ---" in log and "event=restored" in log  # from its checkpoint
 

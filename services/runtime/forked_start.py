@@ -17,7 +17,9 @@ file, its environment the one the launcher gives it, and ends with its exit code
 
 What is not forked: a command line that is not this interpreter's ``-m services.X``
 (an external matcher, a ``wrap``-ped child in a network namespace) and, when the
-fork server cannot be had, anything (the launcher falls back to ``Popen``).
+fork server cannot be had, anything (the launcher falls back to ``Popen``). A forked
+service that dies is restarted as a fork again (the supervisor's tests: back in
+0.25 s instead of 0.50 s as a fresh interpreter).
 """
 
 from __future__ import annotations

@@ -117,7 +117,7 @@ class Child:
     proc: subprocess.Popen | None = None  # or a services.runtime.forked_start.ForkedProcess
     restarts: int = 0
     failed: bool = False
-    forked: bool = False  # its first start was a fork of the fork server (a restart never is)
+    forked: bool = False  # started as a fork of the fork server (and so restarted, while one can be had)
 
     def tail(self, n: int = 15) -> str:
         try:
@@ -211,6 +211,7 @@ class Supervisor:
         self.restart(child)
         child.restarts += 1
         record.update(restarted=True, failed=False, restart_pid=child.proc.pid,
+                      restart_forked=hasattr(child.proc, "exit_code_known"),  # a ForkedProcess: forked again
                       restart_s=round(self.clock() - now, 3), downtime_s=None)
         self._open.append(_Outage(record, child.name, now, before))
         return record
