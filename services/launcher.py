@@ -238,8 +238,8 @@ class Bench:
 
     def fork_summary(self) -> dict:
         """results.json's ``fork_server``: the children started as its forks, the first fork's wait (the server's
-        start and imports) [s], and whether it went
-        before one of them (their exit codes are then unknown: null in ``exit_codes``)."""
+        start and imports) [s], and whether the server went before one of them (``lost``: their exit codes are
+        then unknown, null in ``exit_codes``)."""
         forked = [c.name for c in self.children if c.forked]
         return {"children": forked,
                 "first_start_s": round(self.forker.first_start_s, 3) if self.forker and self.forker.first_start_s else None,
