@@ -134,3 +134,20 @@ def test_a_dead_fork_server_leaves_its_services_running_and_watched(forker, tmp_
     again = forker.start([sys.executable, "-m", "services.router", "--no-such-flag"], _env(), tmp_path / "r2.log", "wb")
     assert again.wait(30) == 2  # a new fork server for the next start
     assert forkserver._forkserver._forkserver_pid != server
+
+
+def test_the_fork_server_has_one_thread_and_one_blas_thread_after_its_imports(forker, tmp_path):
+    """Forking a process with threads copies none of them (a lock held by one stays held): after its imports the
+    server must have only its main thread, and its BLAS one thread (the services' setting), the caller's
+    environment untouched."""
+    from multiprocessing import forkserver
+
+    had = os.environ.get("OPENBLAS_NUM_THREADS")
+    proc = forker.start([sys.executable, "-m", "services.router", "--no-such-flag"], _env(), tmp_path / "r.log", "wb")
+    assert proc.wait(30) == 2  # the server has done its imports: it forked this one
+    server = forkserver._forkserver._forkserver_pid
+    assert len(os.listdir(f"/proc/{server}/task")) == 1
+    with open(f"/proc/{server}/environ", "rb") as fh:
+        environ = fh.read().split(b"\0")
+    assert (b"OPENBLAS_NUM_THREADS=" + (had or "1").encode()) in environ
+    assert os.environ.get("OPENBLAS_NUM_THREADS") == had

@@ -38,7 +38,8 @@ from pathlib import Path
 #: What the fork server imports once (each service's module, hence numpy, scipy, zenoh, msgpack, gravnav).
 PRELOAD = ("services.router", "services.map", "services.simulator", "services.replayer", "services.evaluator",
            "services.recorder", "services.matcher", "gravnav.scenario.world", "gravnav.matchers")
-#: The environment the fork server starts with (its imports then hold one BLAS/OpenMP thread, as the services do).
+#: The environment the fork server starts with unless set already (its imports then hold one BLAS/OpenMP thread,
+#: as the services' do).
 SERVER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
 #: How often a wait looks again at a service whose end it waits for [s].
 WAIT_STEP_S = 0.05
@@ -172,16 +173,13 @@ class ServiceForker:
         """The fork server, started (or started again, were it gone) in :data:`SERVER_ENV`."""
         from multiprocessing import forkserver
 
-        saved = {k: os.environ.get(k) for k in SERVER_ENV}
-        os.environ.update(SERVER_ENV)  # the server's environment is this process's at its start
+        added = [k for k in SERVER_ENV if k not in os.environ]  # what the user set stays (as for Popen's children)
+        os.environ.update({k: SERVER_ENV[k] for k in added})  # the server's environment is this process's at its start
         try:
             forkserver.ensure_running()  # alive: one waitpid
         finally:
-            for k, v in saved.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
+            for k in added:
+                os.environ.pop(k, None)
 
     def start(self, argv: list[str], env: dict, log_path: Path, log_mode: str) -> ForkedProcess:
         """Fork the service of ``argv`` (see :func:`service_module`) with ``env``, its streams to ``log_path``."""
