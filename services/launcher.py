@@ -38,7 +38,7 @@ from messages import keys
 from messages.types import Control, Metrics, ServiceStatus
 from services.bench_plan import CORE_SERVICES, BenchError, BenchPlan
 from services.files.segments import session_segments
-from services.runtime.forked_start import ForkedProcess, ServiceForker, service_module
+from services.runtime.forked_start import ForkedProcess, ServiceForker, known_exit_code, service_module
 from services.runtime.logs import log_event
 from services.runtime.presence import Presence, follow
 from services.runtime.resume import HOLD_SERVICES, RESENT
@@ -233,8 +233,7 @@ class Bench:
                     log_event(_log, "kill", logging.WARNING, name=c.name)
                     os.killpg(c.proc.pid, signal.SIGKILL)
                     c.proc.wait(5)
-        return {c.name: (c.proc.returncode if c.proc and getattr(c.proc, "exit_code_known", True) else None)
-                for c in self.children}  # None: not started, or forked by a fork server that went before it
+        return {c.name: known_exit_code(c.proc) for c in self.children}  # None: not started, or not knowable
 
     def fork_summary(self) -> dict:
         """results.json's ``fork_server``: the children started as its forks, the first fork's wait (the server's

@@ -18,7 +18,7 @@ import time
 
 import pytest
 
-from services.runtime.forked_start import ForkedProcess, ServiceForker, service_module
+from services.runtime.forked_start import ForkedProcess, ServiceForker, known_exit_code, service_module
 from services.runtime.supervision import free_loopback_port, wait_tcp
 
 
@@ -86,7 +86,8 @@ def test_a_sigkill_is_minus_9_and_the_service_leads_its_own_session(forker, tmp_
             proc.wait(0.05)
         assert os.getsid(proc.pid) == proc.pid and os.getpgid(proc.pid) == proc.pid  # like start_new_session
         os.killpg(proc.pid, signal.SIGKILL)
-        assert proc.wait(10) == -signal.SIGKILL
+        assert known_exit_code(proc) is None  # still running
+        assert proc.wait(10) == -signal.SIGKILL and known_exit_code(proc) == -signal.SIGKILL
     finally:
         if proc.poll() is None:
             os.kill(proc.pid, signal.SIGKILL)
@@ -128,6 +129,7 @@ def test_a_dead_fork_server_leaves_its_services_running_and_watched(forker, tmp_
             proc.wait(0.2)
         proc.send_signal(signal.SIGKILL)
         assert proc.wait(10) == 255 and proc.poll() == 255
+        assert known_exit_code(proc) is None  # not the service's own code: unknowable
     finally:
         if proc.poll() is None:
             os.kill(proc.pid, signal.SIGKILL)

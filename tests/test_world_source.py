@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import pytest
 
-from services.runtime.world_source import ahead
+from services.runtime.world_source import Ahead
 
 
 def test_ahead_yields_every_item_in_order_across_chunks():
-    assert list(ahead(iter(range(2503)), chunk=100)) == list(range(2503))
-    assert list(ahead(iter([]))) == []
+    assert list(Ahead(iter(range(2503)), chunk=100)) == list(range(2503))
+    assert list(Ahead(iter([]))) == []
 
 
 def test_ahead_raises_the_producers_error_after_what_it_produced():
@@ -19,7 +19,7 @@ def test_ahead_raises_the_producers_error_after_what_it_produced():
 
     got = []
     with pytest.raises(ValueError, match="world went away"):
-        for item in ahead(broken(), chunk=2):
+        for item in Ahead(broken(), chunk=2):
             got.append(item)
     assert got == [0, 1, 2, 3, 4]
 
@@ -34,7 +34,7 @@ def test_ahead_says_when_every_item_is_formed_and_a_stop_ends_the_wait():
         gate.wait(5.0)
         yield 2
 
-    stream = ahead(slow(), chunk=1)
+    stream = Ahead(slow(), chunk=1)
     stop = threading.Event()
     stop.set()
     assert not stream.wait_formed(stop, poll_s=0.01)  # not formed yet, and told to stop: gives up
@@ -51,7 +51,7 @@ def test_ahead_is_formed_after_a_failure_too():
         yield 1
         raise ValueError("gone")
 
-    stream = ahead(broken())
+    stream = Ahead(broken())
     assert stream.wait_formed(threading.Event(), poll_s=0.01)
     with pytest.raises(ValueError, match="gone"):
         list(stream)

@@ -90,6 +90,14 @@ def run_service(module: str, args: list[str], env: dict, log_path: str, log_mode
         os._exit(rc)
 
 
+def known_exit_code(proc) -> int | None:
+    """``proc``'s exit code (a ``Popen`` or a :class:`ForkedProcess`); None while it runs, or when it cannot be
+    known (a forked service whose fork server went before it)."""
+    if proc is None or proc.poll() is None:
+        return None
+    return proc.returncode if not isinstance(proc, ForkedProcess) or proc.exit_code_known else None
+
+
 class ForkedProcess:
     """The :class:`subprocess.Popen` face of a forked service (what the launcher and the supervisor use).
 

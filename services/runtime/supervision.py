@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Callable
 
 from services.files.mcap_format import utc_now_iso
+from services.runtime.forked_start import ForkedProcess, known_exit_code
 
 #: Restarts of one child allowed within :data:`RESTART_WINDOW_S`; one more and it is recorded as failed.
 MAX_RESTARTS = 3
@@ -197,7 +198,7 @@ class Supervisor:
         recent = [t for t in self._times.get(child.name, []) if now - t < self.policy.window_s]
         record = {"child": child.name, "service": child.service, "pid": child.proc.pid, **exit_fields(rc),
                   "at_s": self._since(now), "at_utc": utc_now_iso(), "restarts_before": child.restarts}
-        if not getattr(child.proc, "exit_code_known", True):  # forked, and its fork server went first
+        if known_exit_code(child.proc) is None:  # forked, and its fork server went first
             record["exit_code"] = None
         before = self.live_instances(child.name)
         self.faults.append(record)
@@ -211,7 +212,7 @@ class Supervisor:
         self.restart(child)
         child.restarts += 1
         record.update(restarted=True, failed=False, restart_pid=child.proc.pid,
-                      restart_forked=hasattr(child.proc, "exit_code_known"),  # a ForkedProcess: forked again
+                      restart_forked=isinstance(child.proc, ForkedProcess),
                       restart_s=round(self.clock() - now, 3), downtime_s=None)
         self._open.append(_Outage(record, child.name, now, before))
         return record

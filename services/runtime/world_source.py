@@ -41,7 +41,7 @@ from services.runtime.logs import log_event
 from services.runtime.service import ServiceRuntime
 
 
-#: Messages handed over at once by :func:`ahead` [messages].
+#: Messages handed over at once by :class:`Ahead` [messages].
 AHEAD_CHUNK = 1000
 
 
@@ -124,11 +124,6 @@ class Ahead:
         return True
 
 
-def ahead(items: Iterable, chunk: int = AHEAD_CHUNK) -> Ahead:
-    """:class:`Ahead` of ``items``: produced by a thread of their own from now on."""
-    return Ahead(items, chunk)
-
-
 def sample_fields(sample, end_t_ns: int) -> dict:
     """The payload fields of the bus ``Sample`` of a library ``MatchingSample`` completed at ``end_t_ns`` [ns]."""
     return {"k": sample.k, "t_ns": s_to_ns(sample.t), "end_t_ns": int(end_t_ns), "ins_position": sample.p_ins,
@@ -177,7 +172,7 @@ def serve_world(rt: ServiceRuntime, run: str, config, seed: int, matchers: list[
     log_event(log, "world_built", scenario=config.name, seed=seed, epochs=len(world.ins.t))
     status_pub = rt.publisher(keys.status(run, rt.service))
     listener = ControlListener(rt, run)
-    stream = ahead(world_messages(world))  # formed while the run gets ready
+    stream = Ahead(world_messages(world))  # formed while the run gets ready
     if realtime > 0:  # paced: formed before it is ready, not beside the matchers' first samples
         t0 = time.perf_counter()
         if not stream.wait_formed(rt.stop_requested):
