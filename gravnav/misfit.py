@@ -55,7 +55,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["MisfitModel", "empirical_autocorrelation", "estimate_misfit", "gaussian_correlation_for"]
+__all__ = ["MisfitModel", "empirical_autocorrelation", "estimate_misfit", "gaussian_correlation_for", "robust_inliers"]
 
 #: Robust outlier cut [robust standard deviations].
 OUTLIER_K = 5.0
@@ -194,6 +194,24 @@ def _fit_exponential(lag, rho, pairs, *, rho_min: float, min_pairs: int, spacing
     return float(-1.0 / slope), float(np.clip(math.exp(ln_c), 0.0, 1.0))
 
 
+def robust_inliers(residual, distance, *, outlier_k: float = OUTLIER_K) -> tuple[np.ndarray, np.ndarray]:
+    """The finite residuals [mGal] and their distances [m] within ``outlier_k`` robust standard deviations of the
+    median (module docstring).
+
+    Raises
+    ------
+    ValueError
+        Fewer than 3 finite residuals, or a decreasing distance.
+    """
+    r, s = _checked(residual, distance)
+    if r.size < 3:
+        raise ValueError(f"the misfit needs at least 3 residuals on the map, got {r.size}")
+    med = float(np.median(r))
+    mad = MAD_TO_STD * float(np.median(np.abs(r - med)))
+    inlier = np.abs(r - med) <= outlier_k * mad if mad > 0 else np.ones(r.size, bool)
+    return r[inlier], s[inlier]
+
+
 def estimate_misfit(residual, distance, *, label: str = "estimated", outlier_k: float = OUTLIER_K,
                     max_lag_m: float = MAX_LAG_M, n_bins: int = N_BINS, rho_min: float = 0.1,
                     min_pairs: int = 10) -> MisfitModel:
@@ -208,12 +226,7 @@ def estimate_misfit(residual, distance, *, label: str = "estimated", outlier_k: 
         Fewer than 3 finite residuals, or a decreasing distance.
     """
     r, s = _checked(residual, distance)
-    if r.size < 3:
-        raise ValueError(f"the misfit needs at least 3 residuals on the map, got {r.size}")
-    med = float(np.median(r))
-    mad = MAD_TO_STD * float(np.median(np.abs(r - med)))
-    inlier = np.abs(r - med) <= outlier_k * mad if mad > 0 else np.ones(r.size, bool)
-    r_in, s_in = r[inlier], s[inlier]
+    r_in, s_in = robust_inliers(r, s, outlier_k=outlier_k)
     datum = float(np.mean(r_in))
     e = r_in - datum
     sigma = float(np.sqrt(np.mean(e * e)))

@@ -142,6 +142,13 @@ def scenario_lines(sc: dict) -> list[str]:
         lines.append(f"  misfit     ship - grid along the GPS track (estimated, feeds the bound only): datum {m['datum_mgal']:+.1f} "
                      f"mGal, sigma {m['sigma_mgal']:.1f} mGal ({m['correlated_fraction'] * 100:.0f}% correlated over "
                      f"{m['correlation_m'] / 1e3:.1f} km), {m['n_used']:.0f} residuals")
+    shapes = sc.get("misfit_shapes")
+    if shapes and sc.get("pcrlb_noise") == "estimated":
+        fits = "; ".join(f"{k} {f['sigma_correlated_mgal']:.1f} mGal over {f['correlation_m'] / 1e3:.1f} km + "
+                         f"{f['sigma_white_mgal']:.2f} white, log-likelihood {f['log_likelihood']:.1f}"
+                         for k, f in shapes["fits"].items())
+        lines.append(f"  shapes     maximum likelihood: {fits}; preferred {shapes['preferred']} (ahead by "
+                     f"{shapes['lead']:.1f}{'' if shapes['decisive'] else ', not decisive'})")
     rows = list(sc["matchers"].values())
     off = rows[0].get("off_grid_fixes", 0) if rows else 0
     if off:
@@ -161,7 +168,9 @@ def bound_text(sc: dict) -> str:
     if not (sc.get("pcrlb_smooth_rmse_m") and sc.get("pcrlb_gaussian_rmse_m")):
         return f", full-state PCRLB {bound:.0f} m" + (" (noise model estimated from the data)" if estimated else "")
     return (f", full-state PCRLB {bound:.0f} m (first-order misfit), {sc['pcrlb_smooth_rmse_m']:.0f} m (second-order), "
-            f"{sc['pcrlb_gaussian_rmse_m']:.0f} m ({exact_bound_label(sc)})")
+            f"{sc['pcrlb_gaussian_rmse_m']:.0f} m ({exact_bound_label(sc)})"
+            + (f", estimated {sc['pcrlb_estimated_rmse_m']:.0f} m (the shape the data prefers: "
+               f"{sc['pcrlb_estimated_shape']})" if sc.get("pcrlb_estimated_rmse_m") else ""))
 
 
 def print_table(results: dict) -> None:

@@ -131,3 +131,27 @@ def test_a_run_in_this_process_uses_one_blas_thread_and_gives_the_callers_back()
             assert pool is None
             assert _blas_threads() == 1
         assert _blas_threads() == 2
+
+
+def test_scipys_own_blas_is_limited_too_when_a_worker_loads_it_later():
+    """SciPy's LAPACK is an OpenBLAS of its own: a worker of a parent that never imported ``scipy.linalg`` still
+    runs it with one thread after importing it (it ran with the machine's cores before)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from gravnav.experiment.executors import open_executor\n"
+        "assert 'scipy.linalg' not in sys.modules\n"
+        "def threads():\n"
+        "    import scipy.linalg\n"
+        "    from threadpoolctl import threadpool_info\n"
+        "    return sorted((p['filepath'].rsplit('/', 1)[-1], p['num_threads']) for p in threadpool_info())\n"
+        "with open_executor('process', workers=2) as pool:\n"
+        "    print(pool.submit(threads).result(timeout=60))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         env={**__import__("os").environ, "OPENBLAS_NUM_THREADS": "2"})
+    assert out.returncode == 0, out.stderr
+    pools = eval(out.stdout)  # [(library, threads), ...]
+    assert len(pools) >= 2 and all(n == 1 for _, n in pools), pools

@@ -13,14 +13,27 @@ Measured gravity (a real cruise): the truth of the misfit is unknown, so its mod
 ``z_k - m(p_true,k)`` along the GPS track, datum removed, with the grid read
 bicubically: the ship measured a smooth field, and a bilinear read's gradient, which
 jumps at every node line, would credit the bound with marks the data cannot hold
-(measured: ship_03's Gaussian bound 1 389 m read bilinearly, 3 712 m bicubically;
+(measured, with the moment fit: ship_03's Gaussian bound 1 389 m read bilinearly, 3 712 m bicubically;
 in a simulated world with a bilinear truth that information is real, and there the
 bound reads as the truth does). The bound then has a
-Gauss-Markov misfit state with the estimated correlated sigma ``sigma sqrt(c)`` and
-e-folding length ``ell``, the white remainder ``sigma sqrt(1 - c)`` (at least
+Gauss-Markov misfit state with an estimated correlated sigma ``sigma_c`` and
+e-folding length ``ell``, the white part ``sigma_w`` (at least
 :data:`MIN_WHITE_MGAL`) as measurement noise, and a datum state with prior standard
-deviation ``max(belief datum sigma, |b|)``; it is labelled "estimated". The
+deviation ``max(belief datum sigma, |b|)``, all from the fit of its shape (below); it
+is labelled "estimated". The
 estimate is for evaluation only, never a matcher's belief (ALGORITHM.md §11).
+
+Each shape of a cruise's bound (first-order, second-order, Gaussian below) takes its
+own parameters, fitted to the same residuals by maximum likelihood
+(:mod:`gravnav.misfit_shape`: datum, correlated sigma, 1/e length and white part
+together). The moment estimate's exponential fit finds almost no white part (a rough
+shape explains the first lag's fall itself); put into a shape smooth at zero lag it
+would credit the bound with a misfit known to 0.1-0.2 mGal from record to record
+(measured, RC2308: the exponential's white part 0.23 mGal, the Gaussian fit's own
+0.73 mGal; its Gaussian bound 2 220 -> 2 655 m). The bound of the shape the data
+prefers (highest likelihood, of the first-, second-, third-order and Gaussian shapes)
+is the *estimated* bound (``pcrlb_estimated_rmse_m``, ``pcrlb_estimated_shape``);
+``misfit_shapes`` has every fit and its log-likelihood.
 
 Beside it, the *smooth* full-state bound (``pcrlb_smooth_rmse_m``) models the same
 misfit as the second-order Gauss-Markov process of :mod:`gravnav.map_error_process`
@@ -59,6 +72,7 @@ from __future__ import annotations
 import numpy as np
 
 from gravnav.misfit import MisfitModel, estimate_misfit
+from gravnav.misfit_shape import SHAPES, ShapeFit, ShapeFits, fit_misfit_shapes
 from gravnav.pcrlb import (
     IntervalTransitions,
     IntervalTransitionsBuilder,
@@ -83,17 +97,34 @@ from gravnav.world.ins import InsErrorModel
 MIN_WHITE_MGAL = 0.1
 
 
+def sample_residuals(world, samples: list[MatchingSample], p_true: np.ndarray) -> np.ndarray:
+    """The matching samples' gravity minus the map at the true positions, read as the bound reads it [mGal]."""
+    return np.array([s.z for s in samples], dtype=float) - world.reference.interp(p_true, _truth_reading(world))
+
+
 def sample_misfit(world, samples: list[MatchingSample], p_true: np.ndarray, dist: np.ndarray) -> MisfitModel | None:
     """The misfit model of the matching samples' gravity against the map at the true positions, read as the
     bound reads it (None: too few)."""
-    r = np.array([s.z for s in samples], dtype=float) - world.reference.interp(p_true, _truth_reading(world))
+    r = sample_residuals(world, samples, p_true)
     if np.count_nonzero(np.isfinite(r)) < 3:
         return None
     return estimate_misfit(r, dist, label="estimated")
 
 
-def noise_model(world, misfit: MisfitModel | None) -> dict:
-    """Map-error sigma and correlation, white sigma and datum prior of the bound (module docstring)."""
+def sample_shapes(world, samples: list[MatchingSample], p_true: np.ndarray, dist: np.ndarray,
+                  misfit: MisfitModel | None) -> ShapeFits | None:
+    """Every misfit shape fitted to a cruise's residuals (:mod:`gravnav.misfit_shape`); None for simulated
+    gravity (its bound has the truth) or too few residuals."""
+    if world.config.gravimeter.source != "track" or misfit is None:
+        return None
+    return fit_misfit_shapes(sample_residuals(world, samples, p_true), dist, start=misfit)
+
+
+def noise_model(world, misfit: MisfitModel | ShapeFit | None) -> dict:
+    """Map-error sigma and correlation, white sigma and datum prior of the bound (module docstring).
+
+    On a cruise ``misfit`` is the shape fit of the bound in question (or the moment estimate); for simulated
+    gravity the truth is used whatever it is."""
     cfg = world.config
     if cfg.gravimeter.source == "track" and misfit is not None:
         return {"source": "estimated", "sigma_map": misfit.sigma_correlated_mgal,
@@ -237,20 +268,32 @@ def accuracy_bounds(world, samples: list[MatchingSample], *, score_from: int, pe
     traj = world.trajectory
     p_true, grad, trans, dist = bound_inputs(world, samples, transitions)
     misfit = sample_misfit(world, samples, p_true, dist)
-    noise = noise_model(world, misfit)
+    shapes = sample_shapes(world, samples, p_true, dist, misfit)
+    noise_of = {k: noise_model(world, shapes.fits[k] if shapes else misfit) for k in SHAPES}
+    noise = noise_of["gm1"]
     sigma_v, sigma_map = noise["sigma_v"], noise["sigma_map"]
-    full = pcrlb_full_state(
-        trans, grad, dist, sigma_map_mgal=max(sigma_map, 1e-6), map_corr_m=noise["corr_m"],
-        sigma_v_mgal=sigma_v, bias_sigma_mgal=noise["datum_sigma"], match_start=score_from,
-    )
-    smooth = pcrlb_full_state(
-        trans, grad, dist, sigma_map_mgal=max(sigma_map, 1e-6), map_corr_m=noise["corr_1e_m"],
-        sigma_v_mgal=sigma_v, bias_sigma_mgal=noise["datum_sigma"], match_start=score_from, map_error_model="gm2",
-    )
+
+    def markov(kernel: str, corr_key: str):
+        n = noise_of[kernel]
+        return pcrlb_full_state(
+            trans, grad, dist, sigma_map_mgal=max(n["sigma_map"], 1e-6), map_corr_m=n[corr_key],
+            sigma_v_mgal=n["sigma_v"], bias_sigma_mgal=n["datum_sigma"], match_start=score_from,
+            map_error_model=kernel,
+        )
+
+    full = markov("gm1", "corr_m")
+    smooth = markov("gm2", "corr_1e_m")
+    ng = noise_of["gaussian"]
     gaussian = None if len(samples) > MAX_SAMPLES else pcrlb_correlated_misfit(  # O(K^2) memory
-        trans, grad, gaussian_misfit_covariance(world, p_true, noise, dist), sigma_v_mgal=sigma_v,
-        bias_sigma_mgal=noise["datum_sigma"], match_start=score_from,
+        trans, grad, gaussian_misfit_covariance(world, p_true, ng, dist), sigma_v_mgal=ng["sigma_v"],
+        bias_sigma_mgal=ng["datum_sigma"], match_start=score_from,
     )
+    estimated = None
+    if shapes is not None:  # the bound of the shape the data prefers
+        preferred = shapes.preferred
+        computed = {"gm1": full, "gm2": smooth, "gaussian": gaussian}
+        chosen = computed[preferred] if preferred in computed else markov(preferred, "corr_1e_m")
+        estimated = None if chosen is None else _scored_rmse(chosen, scored, score_from)  # None: beyond MAX_SAMPLES
     white = pcrlb_white(trans, grad, sigma_map_mgal=sigma_map, sigma_v_mgal=sigma_v, bias_sigma_mgal=noise["datum_sigma"],
                         P0=None, match_start=score_from)
     q = np.array([s.Q_step for s in samples])
@@ -263,10 +306,13 @@ def accuracy_bounds(world, samples: list[MatchingSample], *, score_from: int, pe
         "pcrlb_gaussian_rmse_m": None if gaussian is None else _scored_rmse(gaussian, scored, score_from),
         "pcrlb_white_rmse_m": _scored_rmse(white, scored, score_from),
         "pcrlb_rw_rmse_m": _scored_rmse(rw, scored, score_from),
+        "pcrlb_estimated_rmse_m": estimated,
+        "pcrlb_estimated_shape": None if shapes is None else shapes.preferred,
         "pcrlb_noise": noise["source"],
         "pcrlb_gaussian_kernel": world_misfit_kernel(world),
         "gradient_rms_mgal_per_km": float(np.sqrt(np.nanmean(np.sum(g_track**2, axis=-1))) * 1000.0),
         "misfit": None if misfit is None else misfit.to_dict(),
+        "misfit_shapes": None if shapes is None else shapes.to_dict(),
     }
     if per_sample:
         out["pcrlb_per_sample_m"] = full.rmse_bound_m

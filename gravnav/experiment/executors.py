@@ -31,7 +31,13 @@ def single_threaded_blas() -> None:
     small matrix products of the filters several times slower on a busy host
     (measured: PC-MAPF-GM, N = 200, 5.0 ms/step with OpenBLAS's two threads against
     1.1 ms with one, load ~5 on two cores). Results do not change.
+
+    SciPy's LAPACK is an OpenBLAS of its own, loaded with ``scipy.linalg``; a library
+    loaded after the limit is set runs unlimited, so it is loaded first (measured: a
+    worker that imported ``scipy.linalg`` later ran its Cholesky factorizations with
+    two threads each, 5x slower with two workers on two cores).
     """
+    import scipy.linalg  # noqa: F401  (loads SciPy's own OpenBLAS, so that the limit covers it)
     from threadpoolctl import threadpool_limits
 
     global _LIMITS

@@ -86,6 +86,7 @@ def score_outside_fixes(run: RunFolder, xy: np.ndarray, label: str, *, source: s
                              scored=scored_mask(k, score_from=cfg.experiment.score_from, on_grid=on_grid,
                                                 score_on=cfg.experiment.score_on))
     bounds.pop("misfit", None)
+    bounds.pop("misfit_shapes", None)
     scenario = {k2: v for k2, v in copy.deepcopy(run.scenario_results).items() if k2 != "matchers"}
     scenario.update(bounds, matchers=matchers)
     results = {k2: v for k2, v in run.results.items() if k2 not in ("scenarios", "matchers", "bus")}

@@ -215,6 +215,9 @@ def results_table(sc: dict, paper: dict, n_seeds: int) -> Table:
         if sc.get("pcrlb_gaussian_rmse_m"):
             label = f"**full-state PCRLB ({exact_bound_label(sc)})**"
             rows.append(tuple([label, f"**{sc['pcrlb_gaussian_rmse_m']:.0f}**"] + ["–"] * (len(header) - 2)))
+        if sc.get("pcrlb_estimated_rmse_m"):
+            label = f"**full-state PCRLB (estimated misfit, the shape the data prefers: {sc['pcrlb_estimated_shape']})**"
+            rows.append(tuple([label, f"**{sc['pcrlb_estimated_rmse_m']:.0f}**"] + ["–"] * (len(header) - 2)))
     numeric = tuple(i > 0 and h != "bias (final mGal)" for i, h in enumerate(header))
     return Table(tuple(header), tuple(rows), numeric)
 
@@ -243,6 +246,16 @@ def column_notes(sc: dict) -> str:
     return "Columns: " + "; ".join(notes) + "."
 
 
+def _shape_words(sc: dict) -> str:
+    """``gm3, by 1.3 in log-likelihood: the data cannot tell the shapes apart`` (gravnav.misfit_shape)."""
+    shapes = sc.get("misfit_shapes") or {}
+    words = str(sc.get("pcrlb_estimated_shape"))
+    if shapes.get("lead") is not None:
+        words += (f", ahead of the next by {shapes['lead']:.1f} in log-likelihood"
+                  + ("" if shapes.get("decisive") else ": the data hardly tells the shapes apart"))
+    return words
+
+
 def scenario_notes(name: str, sc: dict, reference: str, paper: dict) -> list[Block]:
     """The bound, the inverse-crime warning, the paper's ordering, Table 4 and the ratios."""
     out: list[Block] = []
@@ -250,17 +263,20 @@ def scenario_notes(name: str, sc: dict, reference: str, paper: dict) -> list[Blo
     if bound is not None:
         out.append(Paragraph(
             f"Accuracy limit: full-state PCRLB {bound:.0f} m"
-            + (" with the misfit model estimated from the data (datum state, Gauss-Markov misfit, white remainder; "
-               "labelled estimated: the truth of a real cruise is unknown)" if sc.get("pcrlb_noise") == "estimated" else "")
+            + (" with the misfit model estimated from the data (datum state, Gauss-Markov misfit, white remainder, "
+               "each shape with its own maximum-likelihood fit; labelled estimated: the truth of a real cruise is "
+               "unknown)" if sc.get("pcrlb_noise") == "estimated" else "")
             + (f"; with the map error smooth at zero lag (second-order Gauss-Markov, the closer stand-in for a "
                f"Gaussian-correlated error) {sc['pcrlb_smooth_rmse_m']:.0f} m" if sc.get("pcrlb_smooth_rmse_m") else "")
             + (f"; with the misfit's own covariance (no stand-in: "
-               + ("the estimated sigma and length in a Gaussian shape" if sc.get("pcrlb_noise") == "estimated"
+               + ("a Gaussian shape fitted to the data" if sc.get("pcrlb_noise") == "estimated"
                   else "the simulated error exactly, the bound of this world"
                   + ("" if sc.get("pcrlb_gaussian_kernel", "gaussian") == "gaussian" else
                      f", a {sc['pcrlb_gaussian_kernel']} process along the track: mpf's own model, so the gap to it "
                      "is the filter's own"))
                + f") {sc['pcrlb_gaussian_rmse_m']:.0f} m" if sc.get("pcrlb_gaussian_rmse_m") else "")
+            + (f"; the estimated bound, of the shape the data prefers ({_shape_words(sc)}), "
+               f"{sc['pcrlb_estimated_rmse_m']:.0f} m" if sc.get("pcrlb_estimated_rmse_m") else "")
             + (f"; white-map-error bound {sc['pcrlb_white_rmse_m']:.0f} m (optimistic)" if sc.get("pcrlb_white_rmse_m") else "")
             + (f"; 2-D random-walk bound {sc['pcrlb_rw_rmse_m']:.0f} m (diagnostic only, not a bound for this world)"
                if sc.get("pcrlb_rw_rmse_m") else "")

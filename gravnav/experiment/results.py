@@ -8,11 +8,16 @@
                        Gaussian or the world's gmN process: the simulated world's own bound;
                        None beyond its sample limit),
                        pcrlb_white_rmse_m, pcrlb_rw_rmse_m,
+                       pcrlb_estimated_rmse_m and pcrlb_estimated_shape (a cruise: the bound
+                       of the misfit shape its data prefers; None for simulated gravity),
                        pcrlb_noise ("truth" | "estimated"), pcrlb_gaussian_kernel ("gaussian", or the
                        "gmN" of a world whose misfit is that process along the track),
                        gradient_rms_mgal_per_km,
                        score_on ("grid" | "all"), misfit_estimated (the misfit model of
                        measured minus map along the true track, seed means; gravnav.misfit),
+                       misfit_shapes (a cruise: {preferred, lead, decisive, fits: {SHAPE: the
+                       maximum-likelihood datum, sigmas, 1/e length, log-likelihood}, seeds};
+                       gravnav.misfit_shape),
                        cruise (a real cruise: grid, spacing, region, records kept and why;
                        gravnav.scenario.cruise.cruise_facts), matchers: {LABEL: ROW},
                        ablation: [STEP]  (when the ablation labels are present)}},
@@ -136,7 +141,7 @@ def aggregate_rows(per_seed: list[dict], step_ms_all: np.ndarray | None = None) 
 def exact_bound_label(sc: dict) -> str:
     """What the Gaussian ("exact") bound of a results scenario ``sc`` conditions on, for tables and legends."""
     if sc.get("pcrlb_noise") == "estimated":
-        return "Gaussian misfit, noise model estimated from the data"
+        return "Gaussian misfit, fitted to the data"
     kernel = sc.get("pcrlb_gaussian_kernel", "gaussian")
     return "Gaussian misfit, the world's own" if kernel == "gaussian" else f"{kernel} misfit along track, the world's own"
 
@@ -160,6 +165,23 @@ def mean_misfit(task_results: list[dict]) -> dict | None:
     return out
 
 
+def mean_shapes(task_results: list[dict]) -> dict | None:
+    """The seed means of each misfit shape's fit (:mod:`gravnav.misfit_shape`), the preferred shape by the mean
+    log-likelihood; None without any (simulated gravity)."""
+    fits = [r["misfit_shapes"] for r in task_results if r.get("misfit_shapes")]
+    if not fits:
+        return None
+    kernels = list(fits[0]["fits"])
+    mean = {k: {f: (v if isinstance(v, str) else float(np.mean([x["fits"][k][f] for x in fits])))
+                for f, v in fits[0]["fits"][k].items()} for k in kernels}
+    ranked = sorted(kernels, key=lambda k: mean[k]["log_likelihood"], reverse=True)
+    lead = mean[ranked[0]]["log_likelihood"] - mean[ranked[1]]["log_likelihood"] if len(ranked) > 1 else float("inf")
+    from gravnav.misfit_shape import DECISIVE_LOG_LIKELIHOOD
+
+    return {"preferred": ranked[0], "lead": float(lead), "decisive": bool(lead >= DECISIVE_LOG_LIKELIHOOD),
+            "fits": mean, "seeds": len(fits)}
+
+
 def build_results(experiment, task_results: list[dict], *, seeds: list[int], run_id: str | None = None) -> dict:
     """Aggregate task results (from :func:`~gravnav.experiment.runner.run_tasks`) into the results dict."""
     scenarios = {}
@@ -174,7 +196,8 @@ def build_results(experiment, task_results: list[dict], *, seeds: list[int], run
             matchers[case.label]["options"] = case.options
         bounds = mean_bounds(mine)
         scenarios[name] = {"config": run.scenario.to_dict(), **bounds, "score_on": run.scenario.experiment.score_on,
-                           "misfit_estimated": mean_misfit(mine), "matchers": matchers}
+                           "misfit_estimated": mean_misfit(mine), "misfit_shapes": mean_shapes(mine),
+                           "matchers": matchers}
         if run.scenario.trajectory.kind == "track" and run.scenario.gravimeter.source == "track":
             from gravnav.scenario.cruise import cruise_facts
 

@@ -184,8 +184,9 @@ def assemble_task(world: World, samples: list[MatchingSample], runs: list[Matche
     if "pcrlb_gaussian_per_sample_m" in bounds:
         tracks["pcrlb_gaussian"] = bounds.pop("pcrlb_gaussian_per_sample_m")
     misfit = bounds.pop("misfit", None)
+    shapes = bounds.pop("misfit_shapes", None)
     return {"scenario": world.config.name, "seed": int(world.seed), "rows": rows, "bounds": bounds, "tracks": tracks,
-            "misfit": misfit}
+            "misfit": misfit, "misfit_shapes": shapes}
 
 
 def run_task(config: ScenarioConfig, seed: int, cases: tuple[Case, ...], score_from: int | None = None):
