@@ -405,8 +405,11 @@ class Evaluation:
         for matcher in list(self.unsent_metrics):
             now = time.monotonic()  # each matcher's own: a put before it may have waited
             if final or now - self.metrics_sent_at.get(matcher, -np.inf) >= METRICS_EVERY_S:
-                self.metrics_pub.put(self.rt.stamper.make(Metrics, **self.unsent_metrics.pop(matcher)))
-                self.metrics_sent_at[matcher] = now
+                msg = self.rt.stamper.make(Metrics, **self.unsent_metrics.pop(matcher))
+                # taken after the stamp: a stall between the decision and the stamp cannot bring the next
+                # message's stamp closer than METRICS_EVERY_S to this one's
+                self.metrics_sent_at[matcher] = time.monotonic()
+                self.metrics_pub.put(msg)
 
     def complete(self) -> bool:
         """The stream has ended, all its truth is handled, and every expected matcher is done and delivered the fixes it announced.
