@@ -55,7 +55,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["MisfitModel", "empirical_autocorrelation", "estimate_misfit", "gaussian_correlation_for", "robust_inliers"]
+__all__ = ["MisfitModel", "empirical_autocorrelation", "estimate_misfit", "gaussian_correlation_for", "robust_inlier_mask",
+           "robust_inliers"]
 
 #: Robust outlier cut [robust standard deviations].
 OUTLIER_K = 5.0
@@ -203,13 +204,27 @@ def robust_inliers(residual, distance, *, outlier_k: float = OUTLIER_K) -> tuple
     ValueError
         Fewer than 3 finite residuals, or a decreasing distance.
     """
+    keep = robust_inlier_mask(residual, distance, outlier_k=outlier_k)
+    return np.asarray(residual, dtype=float).ravel()[keep], np.asarray(distance, dtype=float).ravel()[keep]
+
+
+def robust_inlier_mask(residual, distance, *, outlier_k: float = OUTLIER_K) -> np.ndarray:
+    """Which of the residuals :func:`robust_inliers` keeps: a boolean mask over the inputs (non-finite: False).
+
+    Raises
+    ------
+    ValueError
+        Fewer than 3 finite residuals, or a decreasing distance.
+    """
     r, s = _checked(residual, distance)
     if r.size < 3:
         raise ValueError(f"the misfit needs at least 3 residuals on the map, got {r.size}")
     med = float(np.median(r))
     mad = MAD_TO_STD * float(np.median(np.abs(r - med)))
-    inlier = np.abs(r - med) <= outlier_k * mad if mad > 0 else np.ones(r.size, bool)
-    return r[inlier], s[inlier]
+    r_all, s_all = np.asarray(residual, dtype=float).ravel(), np.asarray(distance, dtype=float).ravel()
+    finite = np.isfinite(r_all) & np.isfinite(s_all)
+    with np.errstate(invalid="ignore"):
+        return finite & (np.abs(r_all - med) <= outlier_k * mad) if mad > 0 else finite
 
 
 def estimate_misfit(residual, distance, *, label: str = "estimated", outlier_k: float = OUTLIER_K,

@@ -20,7 +20,8 @@ robust inliers) are a Gaussian process
     \\operatorname{cov}(e)_{ij} = \\sigma_c^2 \\rho_K(|s_i - s_j|; L) + \\sigma_w^2 \\delta_{ij},
 
 with a datum ``b``, a correlated part of standard deviation ``sigma_c`` whose
-correlation ``rho_K`` has the shape ``K`` (``"gm1"``, ``"gm2"``, ``"gm3"``,
+correlation ``rho_K`` (of the along-track lag for the Markov shapes, of the distance
+between the 2-D positions for the Gaussian one: each as its bound takes it) has the shape ``K`` (``"gm1"``, ``"gm2"``, ``"gm3"``,
 ``"gaussian"``: :func:`gravnav.pcrlb_correlated.correlation`, each falling to 1/e at
 ``L``) and a white part ``sigma_w`` (gravimeter noise, misfit shorter than the
 record spacing). For ``C = cov(e)`` and the generalized-least-squares datum
@@ -50,7 +51,7 @@ import scipy.linalg
 import scipy.optimize
 import scipy.spatial.distance
 
-from gravnav.misfit import MisfitModel, estimate_misfit, robust_inliers
+from gravnav.misfit import MisfitModel, estimate_misfit, robust_inlier_mask, robust_inliers
 from gravnav.pcrlb_correlated import correlation
 
 __all__ = ["DECISIVE_LOG_LIKELIHOOD", "SHAPES", "ShapeFit", "ShapeFits", "fit_misfit_shape", "fit_misfit_shapes"]
@@ -127,11 +128,14 @@ class ShapeFits:
 
 
 class _Lags:
-    """The pairwise lags of a series, kept as its upper triangle (the correlation is evaluated once per pair)."""
+    """The pairwise lags of a series, kept as its upper triangle (the correlation is evaluated once per pair).
 
-    def __init__(self, s: np.ndarray):
-        self.n = s.size
-        self.lag = scipy.spatial.distance.pdist(s[:, None])  # condensed: pairs (i < j) in row order
+    ``x``: distances along track [m], shape (n,), or positions [m], shape (n, 2)."""
+
+    def __init__(self, x: np.ndarray):
+        x = np.asarray(x, dtype=float)
+        self.n = x.shape[0]
+        self.lag = scipy.spatial.distance.pdist(x.reshape(self.n, -1))  # condensed: pairs (i < j) in row order
 
     def covariance(self, kernel: str, sigma_c: float, length: float, sigma_w: float) -> np.ndarray:
         """``sigma_c^2 rho_K(lag; L) + sigma_w^2 I`` [mGal^2], shape (n, n)."""
@@ -157,11 +161,14 @@ def _negative_log_likelihood(theta, r: np.ndarray, lags: _Lags, kernel: str) -> 
     return 0.5 * (quad + logdet + r.size * math.log(2.0 * math.pi)), b
 
 
-def fit_misfit_shape(residual, distance, kernel: str, *, start: MisfitModel | None = None) -> ShapeFit:
+def fit_misfit_shape(residual, distance, kernel: str, *, start: MisfitModel | None = None,
+                     positions=None) -> ShapeFit:
     """The maximum-likelihood model of shape ``kernel`` for residuals [mGal] at along-track distances [m].
 
     Fits the robust inliers of :func:`gravnav.misfit.estimate_misfit` (``start``, its result, is computed when
-    not given and seeds the search).
+    not given and seeds the search). ``positions`` [m], shape (n, 2): the lags of the Gaussian shape are the
+    distances between them, as its bound takes them (a track that comes back beside itself meets the same
+    misfit there); the Markov shapes, whose bounds run along the track, keep the along-track lags.
 
     Raises
     ------
@@ -170,12 +177,19 @@ def fit_misfit_shape(residual, distance, kernel: str, *, start: MisfitModel | No
     """
     if kernel not in ("gaussian", "gm1", "gm2", "gm3", "gm4", "gm5", "gm6"):
         raise ValueError(f"kernel must be 'gaussian' or 'gm1'..'gm6', got {kernel!r}")
-    r, s = robust_inliers(residual, distance)
-    start = start if start is not None else estimate_misfit(residual, distance)
+    r_all, s_all = np.asarray(residual, dtype=float).ravel(), np.asarray(distance, dtype=float).ravel()
+    r, s = robust_inliers(r_all, s_all)
+    start = start if start is not None else estimate_misfit(r_all, s_all)
     sd = max(float(np.std(r)), 1e-3)
     spacing = max(float(np.median(np.diff(s))) if s.size > 1 else 1.0, 1.0)
     span = max(float(s[-1] - s[0]), spacing)
-    lags = _Lags(s)
+    if positions is not None and kernel == "gaussian":
+        xy = np.asarray(positions, dtype=float).reshape(-1, 2)
+        if xy.shape[0] != r_all.size:
+            raise ValueError(f"positions must be one per residual, got {xy.shape[0]} for {r_all.size}")
+        lags = _Lags(xy[robust_inlier_mask(r_all, s_all)])
+    else:
+        lags = _Lags(s)
     bounds = [(math.log(1e-3), math.log(10.0 * sd)), (math.log(spacing / 4.0), math.log(3.0 * span)),
               (math.log(MIN_SIGMA_WHITE_MGAL), math.log(10.0 * sd))]
     ell0 = float(np.clip(start.correlation_m, spacing, span))
@@ -192,19 +206,20 @@ def fit_misfit_shape(residual, distance, kernel: str, *, start: MisfitModel | No
 
 
 def fit_misfit_shapes(residual, distance, kernels: tuple[str, ...] = SHAPES,
-                      start: MisfitModel | None = None) -> ShapeFits:
-    """:func:`fit_misfit_shape` for every shape in ``kernels``.
+                      start: MisfitModel | None = None, positions=None) -> ShapeFits:
+    """:func:`fit_misfit_shape` for every shape in ``kernels`` (``positions``: as there).
 
     The same series fitted again in this process (a cruise's residuals are the same in every seed) is answered
     from a small cache.
     """
     r, s = np.asarray(residual, dtype=float), np.asarray(distance, dtype=float)
-    key = (r.tobytes(), s.tobytes(), tuple(kernels))
+    xy = None if positions is None else np.asarray(positions, dtype=float)
+    key = (r.tobytes(), s.tobytes(), None if xy is None else xy.tobytes(), tuple(kernels))
     if key not in _FITTED:
         start = start if start is not None else estimate_misfit(r, s)
         if len(_FITTED) >= _CACHE_SIZE:
             _FITTED.pop(next(iter(_FITTED)))
-        _FITTED[key] = ShapeFits({k: fit_misfit_shape(r, s, k, start=start) for k in kernels})
+        _FITTED[key] = ShapeFits({k: fit_misfit_shape(r, s, k, start=start, positions=xy) for k in kernels})
     return _FITTED[key]
 
 

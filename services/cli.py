@@ -139,11 +139,11 @@ def scenario_lines(sc: dict) -> list[str]:
     lines = cruise_lines(sc["cruise"]) if sc.get("cruise") else []
     m = sc.get("misfit_estimated")
     if m and sc.get("pcrlb_noise") == "estimated":
-        lines.append(f"  misfit     ship - grid along the GPS track (estimated, feeds the bound only): datum {m['datum_mgal']:+.1f} "
+        lines.append(f"  misfit     ship - grid along the GPS track (estimated, for evaluation only): datum {m['datum_mgal']:+.1f} "
                      f"mGal, sigma {m['sigma_mgal']:.1f} mGal ({m['correlated_fraction'] * 100:.0f}% correlated over "
                      f"{m['correlation_m'] / 1e3:.1f} km), {m['n_used']:.0f} residuals")
     shapes = sc.get("misfit_shapes")
-    if shapes and sc.get("pcrlb_noise") == "estimated":
+    if shapes:
         fits = "; ".join(f"{k} {f['sigma_correlated_mgal']:.1f} mGal over {f['correlation_m'] / 1e3:.1f} km + "
                          f"{f['sigma_white_mgal']:.2f} white, log-likelihood {f['log_likelihood']:.1f}"
                          for k, f in shapes["fits"].items())

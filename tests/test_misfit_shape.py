@@ -93,6 +93,27 @@ def test_a_smooth_fit_finds_the_white_part_the_exponential_moment_fit_leaves_out
     assert fit.sigma_white_mgal == pytest.approx(0.7, rel=0.35)
 
 
+def test_the_gaussian_shape_sees_a_track_that_comes_back_beside_itself():
+    """Out and back 1 km apart: a Gaussian field over the 2-D positions meets the same misfit on both legs; fitted
+    over the positions (as its bound takes them) the Gaussian shape explains that, along the track it cannot."""
+    rng = np.random.default_rng(4)
+    n = 150
+    s = np.arange(n) * 1000.0
+    leg = np.minimum(s, s[-1] - s)  # out to 75 km and back
+    xy = np.column_stack([leg, np.where(s < s[-1] / 2, 0.0, 1000.0)])
+    d = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1))
+    C = 9.0 * correlation("gaussian", d, 10e3) + 0.25 * np.eye(n)
+    r = np.linalg.cholesky(C) @ rng.normal(size=n)
+    along = fit_misfit_shape(r, s, "gaussian")
+    over = fit_misfit_shape(r, s, "gaussian", positions=xy)
+    assert over.log_likelihood > along.log_likelihood + 2 * DECISIVE_LOG_LIKELIHOOD
+    assert over.correlation_m == pytest.approx(10e3, rel=0.35) and over.sigma_white_mgal == pytest.approx(0.5, rel=0.35)
+    markov = fit_misfit_shape(r, s, "gm2", positions=xy)  # the Markov shapes keep the along-track lags
+    assert markov == fit_misfit_shape(r, s, "gm2")
+    with pytest.raises(ValueError, match="one per residual"):
+        fit_misfit_shape(r, s, "gaussian", positions=xy[:-1])
+
+
 def test_a_white_series_decides_no_shape():
     rng = np.random.default_rng(2)
     s = np.arange(200) * 1000.0
@@ -136,4 +157,25 @@ def test_a_cruise_bound_gives_each_shape_its_own_fit():
                                   bias_sigma_mgal=max(cfg.belief.datum_sigma_mgal, abs(g["datum_mgal"])), match_start=sf)
     assert b["pcrlb_gaussian_rmse_m"] == pytest.approx(float(np.sqrt(np.mean(res.rmse_bound_m[scored] ** 2))), rel=1e-9)
     r = sample_residuals(world, samples, p_true)
-    assert shapes == fit_misfit_shapes(r, dist).to_dict()
+    assert shapes == fit_misfit_shapes(r, dist, positions=p_true).to_dict()
+
+
+def test_a_simulated_world_can_show_the_bound_a_cruise_would_have_beside_its_own():
+    """``experiment.estimated_bound``: the world's exact bounds stay as they are; beside them the bound of the
+    misfit shape fitted to the residuals along the true track, as on a cruise."""
+    from gravnav.configio import ConfigError
+    from gravnav.experiment.runner import run_task
+    from gravnav.scenario.config import load_scenario
+
+    short = {"trajectory": {"track_slice": [3480, 3600]}, "experiment": {"score_from": 20}}
+    plain = run_task(load_scenario("realistic-alaska", {**short, "experiment": {"score_from": 20,
+                                                                                 "estimated_bound": False}}), 0, ())
+    shown = run_task(load_scenario("realistic-alaska", short), 0, ())  # the preset sets it
+    assert plain["bounds"]["pcrlb_estimated_rmse_m"] is None and plain["misfit_shapes"] is None
+    for key in ("pcrlb_rmse_m", "pcrlb_smooth_rmse_m", "pcrlb_gaussian_rmse_m"):
+        assert shown["bounds"][key] == plain["bounds"][key]  # the truth's bounds untouched
+    assert shown["bounds"]["pcrlb_noise"] == "truth"
+    assert shown["bounds"]["pcrlb_estimated_shape"] == shown["misfit_shapes"]["preferred"]
+    assert shown["bounds"]["pcrlb_estimated_rmse_m"] > 0
+    with pytest.raises(ConfigError, match="estimated_bound"):
+        load_scenario("realistic-alaska", {"experiment": {"estimated_bound": "yes"}})

@@ -30,7 +30,8 @@ together). The moment estimate's exponential fit finds almost no white part (a r
 shape explains the first lag's fall itself); put into a shape smooth at zero lag it
 would credit the bound with a misfit known to 0.1-0.2 mGal from record to record
 (measured, RC2308: the exponential's white part 0.23 mGal, the Gaussian fit's own
-0.73 mGal; its Gaussian bound 2 220 -> 2 655 m). The bound of the shape the data
+0.74 mGal; its Gaussian bound 2 220 -> 2 778 m). The Gaussian shape is fitted over the
+2-D true positions, as its bound takes them; the Markov shapes along the track. The bound of the shape the data
 prefers (highest likelihood, of the first-, second-, third-order and Gaussian shapes)
 is the *estimated* bound (``pcrlb_estimated_rmse_m``, ``pcrlb_estimated_shape``);
 ``misfit_shapes`` has every fit and its log-likelihood.
@@ -113,11 +114,13 @@ def sample_misfit(world, samples: list[MatchingSample], p_true: np.ndarray, dist
 
 def sample_shapes(world, samples: list[MatchingSample], p_true: np.ndarray, dist: np.ndarray,
                   misfit: MisfitModel | None) -> ShapeFits | None:
-    """Every misfit shape fitted to a cruise's residuals (:mod:`gravnav.misfit_shape`); None for simulated
-    gravity (its bound has the truth) or too few residuals."""
-    if world.config.gravimeter.source != "track" or misfit is None:
+    """Every misfit shape fitted to the residuals (:mod:`gravnav.misfit_shape`): on a cruise, or in a simulated
+    world that asks for the estimated bound (``experiment.estimated_bound``); else, or with too few residuals,
+    None."""
+    cfg = world.config
+    if misfit is None or not (cfg.gravimeter.source == "track" or cfg.experiment.estimated_bound):
         return None
-    return fit_misfit_shapes(sample_residuals(world, samples, p_true), dist, start=misfit)
+    return fit_misfit_shapes(sample_residuals(world, samples, p_true), dist, start=misfit, positions=p_true)
 
 
 def noise_model(world, misfit: MisfitModel | ShapeFit | None) -> dict:
@@ -161,6 +164,23 @@ def gaussian_misfit_covariance(world, p_true: np.ndarray, noise: dict, dist: np.
     if noise["source"] == "truth" and np.all(world.reference.contains(p_true)):
         return grid_field_covariance_at(world.reference, p_true, sigma, length, method=_truth_reading(world))
     return field_covariance_at(p_true, sigma, length)
+
+
+def estimated_bound(world, fit: ShapeFit, trans, grad, dist, p_true, score_from: int, n_samples: int):
+    """The full-state bound with the misfit model ``fit`` (a shape fitted to the residuals, as on a cruise):
+    its Markov recursion, or the Gaussian covariance over the 2-D positions (None beyond MAX_SAMPLES)."""
+    n = {"sigma_map": fit.sigma_correlated_mgal, "corr_1e_m": fit.correlation_m,
+         "sigma_v": max(fit.sigma_white_mgal, MIN_WHITE_MGAL),
+         "datum_sigma": max(world.config.belief.datum_sigma_mgal, abs(fit.datum_mgal))}
+    if fit.kernel == "gaussian":
+        if n_samples > MAX_SAMPLES:
+            return None
+        return pcrlb_correlated_misfit(trans, grad, field_covariance_at(p_true, n["sigma_map"], n["corr_1e_m"]),
+                                       sigma_v_mgal=n["sigma_v"], bias_sigma_mgal=n["datum_sigma"],
+                                       match_start=score_from)
+    return pcrlb_full_state(trans, grad, dist, sigma_map_mgal=max(n["sigma_map"], 1e-6), map_corr_m=n["corr_1e_m"],
+                            sigma_v_mgal=n["sigma_v"], bias_sigma_mgal=n["datum_sigma"], match_start=score_from,
+                            map_error_model=fit.kernel)
 
 
 def _scored_rmse(result, scored: np.ndarray | None, score_from: int) -> float:
@@ -269,7 +289,8 @@ def accuracy_bounds(world, samples: list[MatchingSample], *, score_from: int, pe
     p_true, grad, trans, dist = bound_inputs(world, samples, transitions)
     misfit = sample_misfit(world, samples, p_true, dist)
     shapes = sample_shapes(world, samples, p_true, dist, misfit)
-    noise_of = {k: noise_model(world, shapes.fits[k] if shapes else misfit) for k in SHAPES}
+    measured = world.config.gravimeter.source == "track"
+    noise_of = {k: noise_model(world, shapes.fits[k] if shapes and measured else misfit) for k in SHAPES}
     noise = noise_of["gm1"]
     sigma_v, sigma_map = noise["sigma_v"], noise["sigma_map"]
 
@@ -289,10 +310,11 @@ def accuracy_bounds(world, samples: list[MatchingSample], *, score_from: int, pe
         bias_sigma_mgal=ng["datum_sigma"], match_start=score_from,
     )
     estimated = None
-    if shapes is not None:  # the bound of the shape the data prefers
+    if shapes is not None:  # the bound of the shape the data prefers (simulated gravity: beside the world's own)
         preferred = shapes.preferred
-        computed = {"gm1": full, "gm2": smooth, "gaussian": gaussian}
-        chosen = computed[preferred] if preferred in computed else markov(preferred, "corr_1e_m")
+        computed = {"gm1": full, "gm2": smooth, "gaussian": gaussian} if measured else {}
+        chosen = computed[preferred] if preferred in computed else estimated_bound(
+            world, shapes.fits[preferred], trans, grad, dist, p_true, score_from, len(samples))
         estimated = None if chosen is None else _scored_rmse(chosen, scored, score_from)  # None: beyond MAX_SAMPLES
     white = pcrlb_white(trans, grad, sigma_map_mgal=sigma_map, sigma_v_mgal=sigma_v, bias_sigma_mgal=noise["datum_sigma"],
                         P0=None, match_start=score_from)

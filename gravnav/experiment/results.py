@@ -8,8 +8,9 @@
                        Gaussian or the world's gmN process: the simulated world's own bound;
                        None beyond its sample limit),
                        pcrlb_white_rmse_m, pcrlb_rw_rmse_m,
-                       pcrlb_estimated_rmse_m and pcrlb_estimated_shape (a cruise: the bound
-                       of the misfit shape its data prefers; None for simulated gravity),
+                       pcrlb_estimated_rmse_m and pcrlb_estimated_shape (a cruise, or simulated
+                       gravity with experiment.estimated_bound: the bound of the misfit shape
+                       the residuals prefer; else None),
                        pcrlb_noise ("truth" | "estimated"), pcrlb_gaussian_kernel ("gaussian", or the
                        "gmN" of a world whose misfit is that process along the track),
                        gradient_rms_mgal_per_km,

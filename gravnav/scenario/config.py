@@ -322,6 +322,12 @@ class ExperimentConfig:
         the ship is on the reference map (off it every matcher coasts on the INS;
         those are reported separately as off-grid), "all" every one. A synthetic
         track never leaves its map, so there the two are the same.
+    estimated_bound : bool
+        Simulated gravity: also compute the bound a cruise would have, its misfit model
+        fitted to the residuals along the true track (``pcrlb_estimated_rmse_m``;
+        :mod:`gravnav.experiment.bound`), to set beside the world's exact bound. A cruise
+        always computes it. Costs a maximum-likelihood fit per seed (10-17 s of CPU
+        for a 12-h track of 60-s samples).
     """
 
     matchers: tuple[str, ...] = ("ins", "tercom", "iccp", "sitan", "pf", "pc-mapf-gm")
@@ -331,6 +337,7 @@ class ExperimentConfig:
     matcher_options: dict[str, dict[str, Any]] = field(default_factory=dict)
     score_from: int = 59
     score_on: Literal["grid", "all"] = "grid"
+    estimated_bound: bool = False
 
     def __post_init__(self):
         if self.score_on not in ("grid", "all"):
