@@ -52,7 +52,7 @@ import scipy.optimize
 import scipy.spatial.distance
 
 from gravnav.misfit import MisfitModel, estimate_misfit, robust_inlier_mask, robust_inliers
-from gravnav.pcrlb_correlated import correlation
+from gravnav.pcrlb_correlated import KERNELS, correlation
 
 __all__ = ["DECISIVE_LOG_LIKELIHOOD", "SHAPES", "ShapeFit", "ShapeFits", "fit_misfit_shape", "fit_misfit_shapes"]
 
@@ -175,8 +175,8 @@ def fit_misfit_shape(residual, distance, kernel: str, *, start: MisfitModel | No
     ValueError
         An unknown kernel, fewer than 3 finite residuals, or a decreasing distance.
     """
-    if kernel not in ("gaussian", "gm1", "gm2", "gm3", "gm4", "gm5", "gm6"):
-        raise ValueError(f"kernel must be 'gaussian' or 'gm1'..'gm6', got {kernel!r}")
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
     r_all, s_all = np.asarray(residual, dtype=float).ravel(), np.asarray(distance, dtype=float).ravel()
     r, s = robust_inliers(r_all, s_all)
     start = start if start is not None else estimate_misfit(r_all, s_all)
@@ -193,8 +193,9 @@ def fit_misfit_shape(residual, distance, kernel: str, *, start: MisfitModel | No
     bounds = [(math.log(1e-3), math.log(10.0 * sd)), (math.log(spacing / 4.0), math.log(3.0 * span)),
               (math.log(MIN_SIGMA_WHITE_MGAL), math.log(10.0 * sd))]
     ell0 = float(np.clip(start.correlation_m, spacing, span))
-    # one start: measured on the three cruises, starts at (ell, 90%), (ell, 50%) and (3 ell, 90%) of the
-    # variance correlated end at the same maximum (to 0.01 in log-likelihood) for every shape
+    # one start: starts at (ell, 90%), (ell, 50%) and (3 ell, 90%) of the variance correlated end at the same
+    # maximum (to 0.01 in log-likelihood) for every shape on the three cruises, and with (ell / 3, 50%) too for
+    # the Gaussian over the 2-D positions on the cruises and seed 0 of both realistic presets
     x0 = np.clip(np.log([sd * math.sqrt(0.9), ell0, sd * math.sqrt(0.1)]),
                  [lo for lo, _ in bounds], [hi for _, hi in bounds])
     best = scipy.optimize.minimize(lambda th: _negative_log_likelihood(th, r, lags, kernel)[0], x0,
