@@ -51,7 +51,7 @@ import scipy.linalg
 import scipy.optimize
 import scipy.spatial.distance
 
-from gravnav.misfit import MisfitModel, estimate_misfit, robust_inlier_mask, robust_inliers
+from gravnav.misfit import MisfitModel, estimate_misfit, robust_inlier_mask
 from gravnav.pcrlb_correlated import KERNELS, correlation
 
 __all__ = ["DECISIVE_LOG_LIKELIHOOD", "SHAPES", "ShapeFit", "ShapeFits", "fit_misfit_shape", "fit_misfit_shapes"]
@@ -178,7 +178,8 @@ def fit_misfit_shape(residual, distance, kernel: str, *, start: MisfitModel | No
     if kernel not in KERNELS:
         raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
     r_all, s_all = np.asarray(residual, dtype=float).ravel(), np.asarray(distance, dtype=float).ravel()
-    r, s = robust_inliers(r_all, s_all)
+    keep = robust_inlier_mask(r_all, s_all)
+    r, s = r_all[keep], s_all[keep]
     start = start if start is not None else estimate_misfit(r_all, s_all)
     sd = max(float(np.std(r)), 1e-3)
     spacing = max(float(np.median(np.diff(s))) if s.size > 1 else 1.0, 1.0)
@@ -187,7 +188,7 @@ def fit_misfit_shape(residual, distance, kernel: str, *, start: MisfitModel | No
         xy = np.asarray(positions, dtype=float).reshape(-1, 2)
         if xy.shape[0] != r_all.size:
             raise ValueError(f"positions must be one per residual, got {xy.shape[0]} for {r_all.size}")
-        lags = _Lags(xy[robust_inlier_mask(r_all, s_all)])
+        lags = _Lags(xy[keep])
     else:
         lags = _Lags(s)
     bounds = [(math.log(1e-3), math.log(10.0 * sd)), (math.log(spacing / 4.0), math.log(3.0 * span)),

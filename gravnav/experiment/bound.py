@@ -73,7 +73,7 @@ from __future__ import annotations
 import numpy as np
 
 from gravnav.misfit import MisfitModel, estimate_misfit
-from gravnav.misfit_shape import SHAPES, ShapeFit, ShapeFits, fit_misfit_shapes
+from gravnav.misfit_shape import ShapeFit, ShapeFits, fit_misfit_shapes
 from gravnav.pcrlb import (
     IntervalTransitions,
     IntervalTransitionsBuilder,
@@ -130,16 +130,21 @@ def noise_model(world, misfit: MisfitModel | ShapeFit | None) -> dict:
     gravity the truth is used whatever it is."""
     cfg = world.config
     if cfg.gravimeter.source == "track" and misfit is not None:
-        return {"source": "estimated", "sigma_map": misfit.sigma_correlated_mgal,
-                "corr_m": misfit.correlation_m, "corr_1e_m": misfit.correlation_m,
-                "sigma_v": max(misfit.sigma_white_mgal, MIN_WHITE_MGAL),
-                "datum_sigma": max(cfg.belief.datum_sigma_mgal, abs(misfit.datum_mgal))}
+        return fitted_noise(world, misfit)
     n_avg = max(1, int(round(cfg.sampling.match_interval_s * cfg.sampling.sample_rate_hz)))
     datum = cfg.world.datum_offset_mgal
     return {"source": "truth", "sigma_map": cfg.world.map_error_sigma_mgal, "corr_m": cfg.world.map_error_correlation_m,
             "corr_1e_m": cfg.world.map_error_one_over_e_m,  # the Gaussian correlation's 1/e point
             "sigma_v": cfg.gravimeter.noise_mgal / np.sqrt(n_avg),
             "datum_sigma": max(cfg.belief.datum_sigma_mgal, abs(datum)) if datum != 0 else None}
+
+
+def fitted_noise(world, misfit: MisfitModel | ShapeFit) -> dict:
+    """:func:`noise_model`'s figures from an estimated misfit model (labelled "estimated")."""
+    return {"source": "estimated", "sigma_map": misfit.sigma_correlated_mgal,
+            "corr_m": misfit.correlation_m, "corr_1e_m": misfit.correlation_m,
+            "sigma_v": max(misfit.sigma_white_mgal, MIN_WHITE_MGAL),
+            "datum_sigma": max(world.config.belief.datum_sigma_mgal, abs(misfit.datum_mgal))}
 
 
 def world_misfit_kernel(world) -> str:
@@ -164,23 +169,6 @@ def gaussian_misfit_covariance(world, p_true: np.ndarray, noise: dict, dist: np.
     if noise["source"] == "truth" and np.all(world.reference.contains(p_true)):
         return grid_field_covariance_at(world.reference, p_true, sigma, length, method=_truth_reading(world))
     return field_covariance_at(p_true, sigma, length)
-
-
-def estimated_bound(world, fit: ShapeFit, trans, grad, dist, p_true, score_from: int, n_samples: int):
-    """The full-state bound with the misfit model ``fit`` (a shape fitted to the residuals, as on a cruise):
-    its Markov recursion, or the Gaussian covariance over the 2-D positions (None beyond MAX_SAMPLES)."""
-    n = {"sigma_map": fit.sigma_correlated_mgal, "corr_1e_m": fit.correlation_m,
-         "sigma_v": max(fit.sigma_white_mgal, MIN_WHITE_MGAL),
-         "datum_sigma": max(world.config.belief.datum_sigma_mgal, abs(fit.datum_mgal))}
-    if fit.kernel == "gaussian":
-        if n_samples > MAX_SAMPLES:
-            return None
-        return pcrlb_correlated_misfit(trans, grad, field_covariance_at(p_true, n["sigma_map"], n["corr_1e_m"]),
-                                       sigma_v_mgal=n["sigma_v"], bias_sigma_mgal=n["datum_sigma"],
-                                       match_start=score_from)
-    return pcrlb_full_state(trans, grad, dist, sigma_map_mgal=max(n["sigma_map"], 1e-6), map_corr_m=n["corr_1e_m"],
-                            sigma_v_mgal=n["sigma_v"], bias_sigma_mgal=n["datum_sigma"], match_start=score_from,
-                            map_error_model=fit.kernel)
 
 
 def _scored_rmse(result, scored: np.ndarray | None, score_from: int) -> float:
@@ -290,32 +278,31 @@ def accuracy_bounds(world, samples: list[MatchingSample], *, score_from: int, pe
     misfit = sample_misfit(world, samples, p_true, dist)
     shapes = sample_shapes(world, samples, p_true, dist, misfit)
     measured = world.config.gravimeter.source == "track"
-    noise_of = {k: noise_model(world, shapes.fits[k] if shapes and measured else misfit) for k in SHAPES}
+    noise_of = {k: noise_model(world, shapes.fits[k] if shapes and measured else misfit)
+                for k in ("gm1", "gm2", "gaussian")}
     noise = noise_of["gm1"]
     sigma_v, sigma_map = noise["sigma_v"], noise["sigma_map"]
 
-    def markov(kernel: str, corr_key: str):
-        n = noise_of[kernel]
-        return pcrlb_full_state(
-            trans, grad, dist, sigma_map_mgal=max(n["sigma_map"], 1e-6), map_corr_m=n[corr_key],
-            sigma_v_mgal=n["sigma_v"], bias_sigma_mgal=n["datum_sigma"], match_start=score_from,
-            map_error_model=kernel,
-        )
+    def bound_of(kernel: str, n: dict):
+        """The full-state bound with the misfit of shape ``kernel`` and the figures ``n`` (None: the Gaussian
+        one beyond MAX_SAMPLES, its memory O(K^2))."""
+        if kernel == "gaussian":
+            return None if len(samples) > MAX_SAMPLES else pcrlb_correlated_misfit(
+                trans, grad, gaussian_misfit_covariance(world, p_true, n, dist), sigma_v_mgal=n["sigma_v"],
+                bias_sigma_mgal=n["datum_sigma"], match_start=score_from)
+        return pcrlb_full_state(  # the first-order one with the truth's Gaussian length, the others its 1/e point
+            trans, grad, dist, sigma_map_mgal=max(n["sigma_map"], 1e-6),
+            map_corr_m=n["corr_m" if kernel == "gm1" else "corr_1e_m"], sigma_v_mgal=n["sigma_v"],
+            bias_sigma_mgal=n["datum_sigma"], match_start=score_from, map_error_model=kernel)
 
-    full = markov("gm1", "corr_m")
-    smooth = markov("gm2", "corr_1e_m")
-    ng = noise_of["gaussian"]
-    gaussian = None if len(samples) > MAX_SAMPLES else pcrlb_correlated_misfit(  # O(K^2) memory
-        trans, grad, gaussian_misfit_covariance(world, p_true, ng, dist), sigma_v_mgal=ng["sigma_v"],
-        bias_sigma_mgal=ng["datum_sigma"], match_start=score_from,
-    )
+    full, smooth, gaussian = (bound_of(k, noise_of[k]) for k in ("gm1", "gm2", "gaussian"))
     estimated = None
     if shapes is not None:  # the bound of the shape the data prefers (simulated gravity: beside the world's own)
         preferred = shapes.preferred
         computed = {"gm1": full, "gm2": smooth, "gaussian": gaussian} if measured else {}
-        chosen = computed[preferred] if preferred in computed else estimated_bound(
-            world, shapes.fits[preferred], trans, grad, dist, p_true, score_from, len(samples))
-        estimated = None if chosen is None else _scored_rmse(chosen, scored, score_from)  # None: beyond MAX_SAMPLES
+        chosen = computed[preferred] if preferred in computed else bound_of(
+            preferred, fitted_noise(world, shapes.fits[preferred]))
+        estimated = None if chosen is None else _scored_rmse(chosen, scored, score_from)
     white = pcrlb_white(trans, grad, sigma_map_mgal=sigma_map, sigma_v_mgal=sigma_v, bias_sigma_mgal=noise["datum_sigma"],
                         P0=None, match_start=score_from)
     q = np.array([s.Q_step for s in samples])

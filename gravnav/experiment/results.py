@@ -172,15 +172,12 @@ def mean_shapes(task_results: list[dict]) -> dict | None:
     fits = [r["misfit_shapes"] for r in task_results if r.get("misfit_shapes")]
     if not fits:
         return None
-    kernels = list(fits[0]["fits"])
-    mean = {k: {f: (v if isinstance(v, str) else float(np.mean([x["fits"][k][f] for x in fits])))
-                for f, v in fits[0]["fits"][k].items()} for k in kernels}
-    ranked = sorted(kernels, key=lambda k: mean[k]["log_likelihood"], reverse=True)
-    lead = mean[ranked[0]]["log_likelihood"] - mean[ranked[1]]["log_likelihood"] if len(ranked) > 1 else float("inf")
-    from gravnav.misfit_shape import DECISIVE_LOG_LIKELIHOOD
+    from gravnav.misfit_shape import ShapeFit, ShapeFits
 
-    return {"preferred": ranked[0], "lead": float(lead), "decisive": bool(lead >= DECISIVE_LOG_LIKELIHOOD),
-            "fits": mean, "seeds": len(fits)}
+    mean = {k: ShapeFit(**{f: (v if isinstance(v, str) else float(np.mean([x["fits"][k][f] for x in fits])))
+                           for f, v in first.items()})
+            for k, first in fits[0]["fits"].items()}
+    return {**ShapeFits(mean).to_dict(), "seeds": len(fits)}
 
 
 def build_results(experiment, task_results: list[dict], *, seeds: list[int], run_id: str | None = None) -> dict:
