@@ -7,7 +7,9 @@ matching samples as ``Phi_ins, Q_ins``; plus the map-error and datum states)::
     x^l = [dv, phi, b_g, b_a,      the other 10 INS error states,
            e_map,                  the map error at the vehicle, first-order Gauss-Markov along track
                                    (``map_error_model = "gm2"``: second-order, with its rate de/ds;
-                                   ``"gm3"``: third-order, Matern 5/2, with its rate and curvature),
+                                   ``"gm3"``: third-order, Matern 5/2, with its rate and curvature;
+                                   ``"field"``: the weights w of a 2-D Gaussian-correlated field of
+                                   position, e_map = phi(p)^T w, below),
            b]                      the datum offset (random walk; fixed at 0 with bias = "none")
 
 The true position is ``p = p_INS - dp``, the matching-sample measurement
@@ -53,6 +55,20 @@ ancestries those estimates rest on (path degeneracy: with the exact model on a p
 where one Kalman filter is exact, the cloud collapses to a quarter of the exact spread while
 N_eff stays above half). A small walk keeps the increments from pinning the biases and the
 ancestries diverse (``benchmarks/posterior_agreement.py``; measured in the README).
+
+The map error as a field of position (``map_error_model = "field"``): the misfit is a
+function of where the vehicle is, not of how far it has sailed. :mod:`gravnav.map_error_field`
+writes the belief's Gaussian-correlated misfit (sigma, 1/e length L) as bumps on a lattice,
+``e(p) = phi(p)^T w``, ``w ~ N(0, tau^2 I)``; the weights are linear states (constant in time:
+``A = I``, ``Q = 0``), joined lazily as the particles reach their bumps and forgotten three
+bump radii behind. The measurement row is then position-dependent: the shared ``P`` takes
+``C = [0, phi(p_bar)^T, 1]`` at the cloud's weighted mean ``p_bar`` (the cloud, ~1 km, is
+small against the bumps' width ``L / sqrt 2``), each particle's innovation its own
+``nu_i = z - m(p_i) - phi(p_i)^T w_i - b_i``. With the positions known this is exactly
+Gaussian-process regression of the misfit (``tests/test_map_error_field.py``). Where a
+track turns back within a correlation length of where it has been, the misfit met there
+is already known; and the Gaussian correlation itself is the limit of the Markov orders,
+which the along-track models only approach.
 
 Physics gate (ALGORITHM.md §5 step 3): a particle whose position moved more than
 ``jump_factor v_max dt`` from its previous one is pulled back (``physics``, default on),
@@ -130,6 +146,7 @@ from typing import ClassVar
 import numpy as np
 
 from gravnav.conventions import KNOT
+from gravnav.map_error_field import GaussianFieldBasis
 from gravnav.map_error_process import MAP_ERROR_MODELS, map_error_blocks, n_states
 from gravnav.matchers.base import Fix, Matcher, MatcherConfig
 from gravnav.matchers.bias import BIAS_BELIEF_FIELDS, bias_belief_values
@@ -141,6 +158,9 @@ from gravnav.sampling import MatchingSample
 
 _N_INS = 12
 _NL = _N_INS - 2 + 2  # linear states: 10 INS + map error + bias (gm2: + the map error's rate, before the bias)
+FIELD = "field"  # the map error as a 2-D field of position (gravnav.map_error_field)
+MPF_MAP_ERROR_MODELS = (*MAP_ERROR_MODELS, FIELD)
+_FIELD_FORGET_RADII = 3.0  # the field's bumps farther than this many bump radii from the cloud are forgotten
 
 
 def _sym(M: np.ndarray) -> np.ndarray:
@@ -206,10 +226,11 @@ class MpfConfig(MatcherConfig):
         Re-initialize when ``SS_INS / SS_fix`` falls below it (module docstring); None = off.
     lost_fit_window : int
         Samples of that test [-].
-    map_error_model : {"gm1", ..., "gm6"}
+    map_error_model : {"gm1", ..., "gm6", "field"}
         The map error along track: first-order Gauss-Markov (default; what the PCRLB
         assumes) or of order 2 to 6, smooth at zero lag (:func:`map_error_blocks`),
-        all with the belief's sigma and 1/e length. A band-limited misfit (a satellite
+        all with the belief's sigma and 1/e length; or ``"field"``, a Gaussian-correlated
+        field of 2-D position with the same sigma and 1/e length (module docstring). A band-limited misfit (a satellite
         model's omitted short wavelengths, a Gaussian-correlated simulated error)
         barely changes over one interval; the first-order model lets it wander
         ``sigma sqrt(2 d / L)`` per interval, and each particle's map-error state then
@@ -283,7 +304,7 @@ class MpfConfig(MatcherConfig):
              "lost_fit_ratio", "> 0 or None")
         need(isinstance(self.lost_fit_window, int) and self.lost_fit_window >= 2, "lost_fit_window", "an integer >= 2")
         need(self.reinit_region in ("ins", "suitability"), "reinit_region", "'ins' or 'suitability'")
-        need(self.map_error_model in MAP_ERROR_MODELS, "map_error_model", f"one of {MAP_ERROR_MODELS}")
+        need(self.map_error_model in MPF_MAP_ERROR_MODELS, "map_error_model", f"one of {MPF_MAP_ERROR_MODELS}")
         need(0 <= self.resample_threshold <= 1, "resample_threshold", "in [0, 1]")
         need(isinstance(self.nis_window, int) and self.nis_window >= 2, "nis_window", "an integer >= 2")
         need(self.r_scale_max >= 1, "r_scale_max", ">= 1")
@@ -306,11 +327,17 @@ class MarginalizedParticleFilter(Matcher):
         if config.reinit_region == "suitability" and suit is None:
             raise ValueError("reinit_region = 'suitability' needs maps with a suitability layer (a MultiScaleMap)")
         self._resample = RESAMPLERS["systematic"]
-        self._ne = n_states(config.map_error_model)  # map-error states
-        self._nl = _NL - 1 + self._ne  # linear states
+        self._is_field = config.map_error_model == FIELD
         self._ie = _N_INS - 2  # index of e_map among them (the datum is the last)
+        self._set_map_error_states(0 if self._is_field else n_states(config.map_error_model))
+
+    def _set_map_error_states(self, n_e: int) -> None:
+        """The number of map-error states (the field's grows as bumps join) and the along-track row ``C``."""
+        self._ne = n_e
+        self._nl = _NL - 1 + n_e  # linear states
         self._C = np.zeros(self._nl)
-        self._C[self._ie] = 1.0
+        if not self._is_field:
+            self._C[self._ie] = 1.0
         self._C[-1] = 1.0
 
     # ------------------------------------------------------------------ init
@@ -326,6 +353,9 @@ class MarginalizedParticleFilter(Matcher):
         if spread != 1.0:
             P0_ins = np.asarray(P0_ins, dtype=float) * spread**2
         Pnn, Pnl, Pll = P0_ins[:2, :2], P0_ins[:2, 2:], P0_ins[2:, 2:]
+        if self._is_field:  # a fresh field: its bumps join as the particles reach them
+            self._field = GaussianFieldBasis(cfg.map_error_sigma_mgal, cfg.map_error_correlation_m)
+            self._set_map_error_states(0)
         Lc = np.linalg.cholesky(_sym(Pnn) + 1e-9 * np.eye(2))
         dp = self.rng.standard_normal((N, 2)) @ Lc.T
         G = np.linalg.solve(Pnn + 1e-9 * np.eye(2), Pnl).T  # (10, 2): E[x_ins_rest | dp] = G dp
@@ -334,8 +364,9 @@ class MarginalizedParticleFilter(Matcher):
         P = np.zeros((self._nl, self._nl))
         P[: _N_INS - 2, : _N_INS - 2] = _sym(Pll - G @ Pnl)
         e = slice(self._ie, self._ie + self._ne)
-        P[e, e] = map_error_blocks(cfg.map_error_model, cfg.map_error_sigma_mgal**2 * self._r_scale,
-                                   cfg.map_error_correlation_m, 0.0)[2]
+        if not self._is_field:
+            P[e, e] = map_error_blocks(cfg.map_error_model, cfg.map_error_sigma_mgal**2 * self._r_scale,
+                                       cfg.map_error_correlation_m, 0.0)[2]
         P[-1, -1] = cfg.bias_sigma0_mgal**2 if cfg.bias == "state" else 1e-12
         if cfg.bias == "state":
             self._xl[:, -1] = cfg.bias_prior_mgal
@@ -358,8 +389,11 @@ class MarginalizedParticleFilter(Matcher):
         Phi = sample.Phi_ins if sample.Phi_ins is not None else np.eye(_N_INS)
         Qi = sample.Q_ins if sample.Q_ins is not None else np.zeros((_N_INS, _N_INS))
         d = float(np.hypot(*np.asarray(sample.delta_s, dtype=float)))
-        Phi_e, Q_e, _ = map_error_blocks(cfg.map_error_model, cfg.map_error_sigma_mgal**2 * self._r_scale,
-                                         cfg.map_error_correlation_m, d)
+        if self._is_field:  # a field of position: constant in time
+            Phi_e, Q_e = np.eye(self._ne), np.zeros((self._ne, self._ne))
+        else:
+            Phi_e, Q_e, _ = map_error_blocks(cfg.map_error_model, cfg.map_error_sigma_mgal**2 * self._r_scale,
+                                             cfg.map_error_correlation_m, d)
         e = slice(2 + self._ie, 2 + self._ie + self._ne)
         A = np.zeros((2 + self._nl, 2 + self._nl))
         A[:_N_INS, :_N_INS] = Phi
@@ -404,7 +438,15 @@ class MarginalizedParticleFilter(Matcher):
         A_bar = All - D @ Anl
         Q_bar = _sym(Ql - D @ Qnl)
         Lg = A_bar @ P @ Anl.T @ np.linalg.inv(N_cov)
-        self._xl = (self._xl @ A_bar.T + self._dp @ Aln.T + eta @ D.T + (eta - self._xl @ Anl.T) @ Lg.T)
+        if self._is_field:  # the field's block of A_bar is the identity and uncoupled: O(N n) instead of O(N n^2)
+            r = np.r_[: self._ie, self._nl - 1]
+            xr = self._xl[:, r]
+            inn = eta - xr @ Anl[:, r].T
+            xl = self._xl + inn @ Lg.T
+            xl[:, r] += xr @ (A_bar[np.ix_(r, r)] - np.eye(r.size)).T + self._dp @ Aln[r].T + eta @ D[r].T
+            self._xl = xl
+        else:
+            self._xl = (self._xl @ A_bar.T + self._dp @ Aln.T + eta @ D.T + (eta - self._xl @ Anl.T) @ Lg.T)
         self._P = _sym(A_bar @ P @ A_bar.T + Q_bar - Lg @ N_cov @ Lg.T)
         self._dp = new_dp
         return n_clip
@@ -419,8 +461,11 @@ class MarginalizedParticleFilter(Matcher):
         diag: dict = {"on_map": on_map, "reinitialized": False, "resampled": False, "physics_clipped": n_clip,
                       "diverged": False}
         updated = False
+        field_row = None
         if math.isfinite(float(sample.z)) and on_map:
-            updated = self._measurement_update(sample, pos, m, finite, diag)
+            if self._is_field:
+                field_row = self._field_rows(pos, finite)
+            updated = self._measurement_update(sample, pos, m, finite, diag, field_row)
         w = np.exp(self._log_w)
         n_eff = float(1.0 / np.dot(w, w))
         if updated and n_eff < cfg.resample_threshold * cfg.n_particles:
@@ -437,22 +482,65 @@ class MarginalizedParticleFilter(Matcher):
             mean_dp, cov = np.zeros(2), np.asarray(sample.P_ins, dtype=float).copy()
             diag["reinitialized"] = True
         xl_mean = w @ self._xl if not diag["reinitialized"] else np.zeros(self._nl)
-        diag.update(n_eff=n_eff, nis_mean=nis_mean, r_scale=self._r_scale, map_error_mgal=float(xl_mean[self._ie]),
+        if not self._is_field:
+            map_error = float(xl_mean[self._ie])
+        elif field_row is not None and not diag["reinitialized"]:
+            map_error = float(field_row[1] @ xl_mean[self._ie + field_row[0]])
+        else:
+            map_error = float("nan")
+        diag.update(n_eff=n_eff, nis_mean=nis_mean, r_scale=self._r_scale, map_error_mgal=map_error,
                     reinitializations=self._reinits)
         if cfg.bias == "state":  # an estimate only on the map (module docstring, datum reporting)
             diag["bias_mgal"] = float(xl_mean[-1]) if on_map else float("nan")
             diag["bias_sigma_mgal"] = float(math.sqrt(max(self._P[-1, -1], 0.0)))
         return Fix(k=sample.k, t=sample.t, position=p_ins - mean_dp, covariance=cov, matched=True, diagnostics=diag)
 
-    def _measurement_update(self, sample: MatchingSample, pos, m, finite, diag: dict) -> bool:
+    def _field_rows(self, pos: np.ndarray, finite: np.ndarray):
+        """The field's bumps near the cloud, joined to the state if new: (their indices, the row at the cloud's
+        mean, the rows of every particle).
+
+        The shared covariance ``P`` takes one row, ``phi`` at the cloud's weighted mean; each particle's
+        innovation its own ``phi(p_i)`` (the cloud is small against the bumps' width: 1-2 km against ~29 km).
+        """
+        field = self._field
+        inside = pos[finite]
+        added = field.activate(inside)
+        if added:  # new bumps: prior tau^2 * r_scale, independent of everything, inserted before the datum
+            at = self._ie + self._ne
+            self._xl = np.insert(self._xl, [at] * added, 0.0, axis=1)
+            P = np.insert(np.insert(self._P, [at] * added, 0.0, axis=0), [at] * added, 0.0, axis=1)
+            new = np.arange(at, at + added)
+            P[new, new] = field.weight_variance * self._r_scale
+            self._P = P
+            self._set_map_error_states(self._ne + added)
+        w = np.exp(self._log_w - log_sum_exp(self._log_w))
+        centre = w @ pos if finite.all() else inside.mean(0)
+        keep = field.forget(centre, _FIELD_FORGET_RADII * field.radius_m)
+        if keep.size < self._ne:  # bumps left far behind: marginalized out of the state
+            cols = np.r_[: self._ie, self._ie + keep, self._nl - 1]
+            self._xl = self._xl[:, cols]
+            self._P = self._P[np.ix_(cols, cols)]
+            self._set_map_error_states(keep.size)
+        reach = float(np.sqrt(((inside - centre) ** 2).sum(1).max()))
+        index = field.local(centre, reach)
+        return index, field.rows(centre, index)[0], field.rows(pos, index)
+
+    def _measurement_update(self, sample: MatchingSample, pos, m, finite, diag: dict, field_row=None) -> bool:
         """Step 2 (weights, the particles' Kalman filters, the NIS monitor, the scale); False if degenerate."""
         cfg = self.config
         z = float(sample.z)
         n_avg = sample.n_z if sample.n_z else float(sample.dt) * cfg.gravimeter_rate_hz  # readings in the mean
         sigma_v2 = cfg.gravimeter_sigma_mgal**2 / max(1.0, float(n_avg))
-        C = self._C
+        if field_row is None:
+            C = self._C
+            predicted = self._xl @ C
+        else:  # the field's row at the cloud for P, each particle's own for its innovation
+            index, row, rows = field_row
+            C = self._C.copy()
+            C[self._ie + index] = row
+            predicted = np.einsum("nj,nj->n", rows, self._xl[:, self._ie + index]) + self._xl[:, -1]
         S = float(C @ self._P @ C) + sigma_v2 * self._r_scale
-        nu = np.where(finite, z - np.where(finite, m, 0.0) - self._xl @ C, 0.0)
+        nu = np.where(finite, z - np.where(finite, m, 0.0) - predicted, 0.0)
         if cfg.likelihood == "student":
             q = nu * nu / S
             loglik = -0.5 * (cfg.student_dof + 1.0) * np.log1p(q / cfg.student_dof)
