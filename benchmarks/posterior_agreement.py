@@ -64,7 +64,7 @@ import time
 
 import numpy as np
 
-from gravnav.map_error_process import map_error_blocks
+from gravnav.map_error_process import MAP_ERROR_MODELS, map_error_blocks
 from gravnav.matchers.base import Fix
 from gravnav.matchers.mpf import _N_INS, MarginalizedParticleFilter, MpfConfig
 from gravnav.metrics import monte_carlo_summary
@@ -300,9 +300,12 @@ def main(argv: list[str] | None = None) -> int:
     for text in args.set:
         overrides = merge(overrides, parse_override(text))
     config = load_scenario(args.preset, overrides)
-    # the exact model of the gm3 world: no datum walk (unless asked) and no position walk (unless an --mpf-option)
+    # the exact model of the gm3 world: its misfit process, no datum walk (unless asked) and no position walk
+    # (unless an --mpf-option)
     options = {**config.experiment.matcher_options.get("mpf", {}), "bias_process_sigma_mgal": args.datum_walk,
                "position_random_walk_m_sqrt_h": 0.0, "n_particles": args.particles}
+    if config.world.map_error_process in MAP_ERROR_MODELS:
+        options["map_error_model"] = config.world.map_error_process
     for text in args.mpf_option:
         options.update(parse_override(text))
     belief = {k: v for k, v in MpfConfig.belief_values(config.navigator_belief()).items() if k not in options}

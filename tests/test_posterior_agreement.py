@@ -50,7 +50,7 @@ def test_no_split_where_the_map_is_a_plane_and_splits_within_n_max_where_it_bend
     samples = world.matching_samples()[:120]
     belief = pa.MpfConfig.belief_values(config.navigator_belief())
     options = {**config.experiment.matcher_options.get("mpf", {}), "bias_process_sigma_mgal": 0.0,
-               "position_random_walk_m_sqrt_h": 0.0}
+               "position_random_walk_m_sqrt_h": 0.0, "map_error_model": "gm3"}
     cfg = pa.MpfConfig(**{k: v for k, v in belief.items() if k not in options}, **options)
     bank = pa.GaussianSumBank(cfg, plane, np.random.default_rng(0), n_max=50, tau=0.01)
     counts = [(bank.reset(s) if i == 0 else bank.step(s)).diagnostics["n_components"] for i, s in enumerate(samples)]
@@ -78,7 +78,7 @@ def test_on_a_plane_mpf_collapses_without_the_position_walk_and_keeps_the_exact_
 
     def config_with(walk):
         options = {**config.experiment.matcher_options.get("mpf", {}), "bias_process_sigma_mgal": 0.0,
-                   "position_random_walk_m_sqrt_h": walk}
+                   "position_random_walk_m_sqrt_h": walk, "map_error_model": "gm3"}
         return pa.MpfConfig(**{k: v for k, v in belief.items() if k not in options}, **options)
 
     def spread(matcher):
