@@ -158,3 +158,23 @@ def test_a_long_track_carries_a_bounded_field_state():
     assert fix.diagnostics["reinitializations"] == 0
     assert max(sizes[100:]) - min(sizes[100:]) <= 0.1 * max(sizes[100:]) and max(sizes) < 200
     assert (np.hypot(*(mpf._field.centres - samples[-1].p_ins).T) <= 3.01 * mpf._field.radius_m).all()
+
+
+def test_a_field_filter_pickled_mid_run_goes_on_exactly_as_the_one_never_stopped():
+    """The checkpoints (gravnav.checkpoint) pickle the whole matcher: the lattice and its states go with it."""
+    import pickle
+
+    _, samples = _known_position_samples(np.random.default_rng(5))
+    grid = GravityMap(values=np.zeros((200, 200)), x0=-50e3, y0=-50e3, dx=1000.0, dy=1000.0)
+    options = {"map_error_model": "field", "map_error_sigma_mgal": SIGMA, "map_error_correlation_m": L,
+               "gravimeter_sigma_mgal": 0.5, "gravimeter_rate_hz": 1.0, "bias": "state", "bias_sigma0_mgal": 10.0,
+               "bias_prior_mgal": 0.0, "n_particles": 50}
+    a = make_matcher("mpf", grid, np.random.default_rng(1), options)
+    first = [a.reset(s) if s.k == 0 else a.step(s) for s in samples[:70]]
+    b = pickle.loads(pickle.dumps(a))
+    rest_a = [a.step(s) for s in samples[70:]]
+    rest_b = [b.step(s) for s in samples[70:]]
+    assert first[-1].diagnostics["map_error_mgal"] == first[-1].diagnostics["map_error_mgal"]  # a number
+    np.testing.assert_array_equal([f.position for f in rest_a], [f.position for f in rest_b])
+    np.testing.assert_array_equal([f.diagnostics["map_error_mgal"] for f in rest_a],
+                                  [f.diagnostics["map_error_mgal"] for f in rest_b])

@@ -65,7 +65,9 @@ bump radii behind. The measurement row is then position-dependent: the shared ``
 ``C = [0, phi(p_bar)^T, 1]`` at the cloud's weighted mean ``p_bar`` (the cloud, ~1 km, is
 small against the bumps' width ``L / sqrt 2``), each particle's innovation its own
 ``nu_i = z - m(p_i) - phi(p_i)^T w_i - b_i``. With the positions known this is exactly
-Gaussian-process regression of the misfit (``tests/test_map_error_field.py``). Where a
+Gaussian-process regression of the misfit (``tests/test_map_error_field.py``). The
+residual-based scale below widens the prior of the bumps that join after it has grown (a
+field has no process noise to scale). Where a
 track turns back within a correlation length of where it has been, the misfit met there
 is already known; and the Gaussian correlation itself is the limit of the Markov orders,
 which the along-track models only approach.
