@@ -23,6 +23,8 @@ import statistics
 import tempfile
 from pathlib import Path
 
+from benchmarks.figures import write_figures
+
 MATCHERS = ["ins", "tercom", "iccp", "sitan", "pf", "pc-mapf-gm"]
 
 
@@ -70,9 +72,7 @@ def main(argv: list[str] | None = None) -> int:
         "paced": {"realtime": args.realtime, **paced},
     }
     print(json.dumps(out, indent=2))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
+    write_figures(args.json, out)
     return 0
 
 

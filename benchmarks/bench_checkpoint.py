@@ -14,11 +14,12 @@ compare figures as ratios, the machine is shared.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import tempfile
 import time
 from pathlib import Path
+
+from benchmarks.figures import write_figures
 
 MATCHERS = ["ins", "tercom", "iccp", "sitan", "pf", "pc-mapf-gm", "mpf"]
 
@@ -35,7 +36,8 @@ def measure(repeats: int = 20, hours: float = 2.0) -> dict:
     rows = {}
     with tempfile.TemporaryDirectory() as tmp:
         for case in exp.runs[0].cases:
-            matcher = make_matcher(case.name, world.maps, matcher_rng(0, case.label), case.options)
+            matcher = make_matcher(case.name, world.maps, matcher_rng(0, case.label), case.options,
+                                   belief=world.config.navigator_belief())
             sampler = matching_sampler_for(world.config, world.maps)
             for e in epochs[: len(epochs) // 2]:
                 s = sampler.push(e)
@@ -66,8 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'matcher':12s} {'size MB':>9s} {'write ms':>9s} {'load ms':>9s}   (medians of {args.repeats})")
     for label, r in out["matchers"].items():
         print(f"{label:12s} {r['bytes'] / 1e6:9.3f} {r['write_ms_median']:9.2f} {r['load_ms_median']:9.2f}")
-    if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=2))
+    write_figures(args.json, out)
     return 0
 
 

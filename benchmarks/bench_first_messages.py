@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         out[mode] = r = one_mode(shm, args.size)
         print(f"{mode}: first two {r['first_two_ms']} ms, the later {len(r['latency_ms']) - 2} median "
               f"{r['later_median_ms']} ms", flush=True)
-    from benchmarks.bench_speed import write_figures
+    from benchmarks.figures import write_figures
 
     write_figures(args.json, out)
     return 0

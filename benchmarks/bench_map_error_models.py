@@ -12,10 +12,10 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from pathlib import Path
 
 import numpy as np
 
+from benchmarks.figures import write_figures
 from gravnav.experiment.executors import single_threaded_blas
 from gravnav.matchers.registry import make_matcher
 from gravnav.scenario.config import load_scenario
@@ -54,9 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     ref = out["step_ms_median"]["gm3"]
     out["median_over_gm3"] = {m: v / ref for m, v in out["step_ms_median"].items()}
     print(json.dumps(out, indent=2))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
+    write_figures(args.json, out)
     return 0
 
 

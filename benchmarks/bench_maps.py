@@ -14,7 +14,6 @@ Usage: ``python -m benchmarks.bench_maps [--preset paper-sim] [--repeats R] [--j
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import resource
@@ -24,6 +23,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from benchmarks.figures import write_figures
 
 _CHILD = ("from gravnav.scenario.config import load_scenario; from gravnav.scenario.reference import reference_maps; "
           "reference_maps(load_scenario({preset!r}).map)")
@@ -91,9 +92,7 @@ def main(argv: list[str] | None = None) -> dict:
           f"cache, {mc['on_median_s']:.2f} s with it (x{mc['ratio']:.1f})")
     print(f"full-state bound over {b['samples']} samples: first-order recursion {b['markov_median_s'] * 1e3:.0f} ms, "
           f"Gaussian conditioning {b['gaussian_median_s'] * 1e3:.0f} ms (x{b['ratio']:.1f})")
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    write_figures(args.json, result)
     return result
 
 

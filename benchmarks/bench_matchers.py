@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 
+from benchmarks.figures import write_figures
 from gravnav.experiment.speed import matcher_benchmark
 
 
@@ -20,9 +20,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     out = matcher_benchmark(ns=tuple(int(n) for n in args.ns.split(",")))
     print(json.dumps(out, indent=2))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
+    write_figures(args.json, out)
     return 0
 
 

@@ -28,6 +28,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from benchmarks.figures import write_figures
 from services.bench_plan import DEFAULT_BENCH_MATCHERS
 
 
@@ -143,13 +144,6 @@ def main(argv: list[str] | None = None) -> int:
                                            Path(tmp))
     write_figures(args.json, out)
     return 0
-
-
-def write_figures(path: str | None, out: dict) -> None:
-    """The figures as JSON into ``path`` (its folder made), when a path is given."""
-    if path:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_text(json.dumps(out, indent=2) + "\n")
 
 
 if __name__ == "__main__":

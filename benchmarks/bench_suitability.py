@@ -8,7 +8,6 @@ The cache is disabled, so every repeat computes from scratch; the median wall ti
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import statistics
 import time
@@ -16,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.figures import write_figures
 from gravnav.maps.suitability import SuitabilityConfig, suitability
 from gravnav.maps.synthetic import strong_field
 
@@ -61,9 +61,7 @@ def main(argv: list[str] | None = None) -> float:
         f"suitability {result['grid'][0]}x{result['grid'][1]}: median {result['median_s']:.3f} s "
         f"over {args.repeats} runs (min {min(result['times_s']):.3f}, max {max(result['times_s']):.3f})"
     )
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    write_figures(args.json, result)
     return result["median_s"]
 
 
